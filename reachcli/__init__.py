@@ -1,0 +1,13 @@
+"""reach: learned Hamilton-Jacobi reachability with MPC guidance (Feng, Qiu and Bansal)."""
+
+__version__ = "0.1.0"
+
+
+def load_value_function(path, device="cpu"):
+    """Open a ground-truth file (or, later, a trained checkpoint) as an object with ``value(t, x)``."""
+    from reachcli.valuefn import load_value_function as _load
+
+    return _load(path, device=device)
+
+
+__all__ = ["__version__", "load_value_function"]

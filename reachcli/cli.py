@@ -1,0 +1,195 @@
+"""The ``reach`` command: one subcommand per stage; flags -> config -> a stage function.
+
+Every error a user can cause is a :class:`ReachError`, printed as one line with exit code 2.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from reachcli import stages
+from reachcli.artifacts import describe_file, merge_labels, write_labels
+from reachcli.config import Config, load_config
+from reachcli.errors import ReachError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="Learned Hamilton-Jacobi reachability with MPC guidance: safe sets of robots, stage by stage.",
+)
+
+SystemOpt = Annotated[str | None, typer.Option("--system", help="System name, or package.module:ClassName.")]
+ConfigOpt = Annotated[Path | None, typer.Option("--config", help="Pipeline YAML (default pipelines/<system>.yaml).")]
+ProfileOpt = Annotated[str | None, typer.Option("--profile", help="Profile of the pipeline file: paper, cpu, smoke.")]
+SetOpt = Annotated[list[str] | None, typer.Option("--set", help="Override a config key: --set mpc.samples=50.")]
+SeedOpt = Annotated[int | None, typer.Option("--seed", help="Random seed (default: the config's).")]
+DeviceOpt = Annotated[str | None, typer.Option("--device", help="cpu or cuda (default: the config's).")]
+OutOpt = Annotated[Path | None, typer.Option("--out", help="Output file (default artifacts/<case>/<profile>/...).")]
+InputOpt = Annotated[Path | None, typer.Option("--input", help="Input artifact (default: the previous stage's).")]
+
+
+def _config(system, config, profile, sets, seed, device) -> Config:
+    if system is None and config is None:
+        raise ReachError("give --system NAME or --config FILE (see 'reach systems')")
+    return load_config(config, profile, sets or [], system=system, seed=seed, device=device)
+
+
+def _case(config_path: Path | None, cfg: Config) -> str:
+    return config_path.stem if config_path is not None else cfg.system.replace(":", "_").replace(".", "_")
+
+
+def _default(config_path, cfg: Config, profile, name: str, given: Path | None) -> Path:
+    if given is not None:
+        return given
+    return Path("artifacts") / _case(config_path, cfg) / (profile or "default") / name
+
+
+def _done(path: Path, summary: str) -> None:
+    typer.echo(f"wrote {path}: {summary}")
+
+
+@app.command("gen-mpc")
+def gen_mpc_cmd(
+    system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
+    seed: SeedOpt = None, device: DeviceOpt = None, out: OutOpt = None,
+    shard: Annotated[str | None, typer.Option(
+        "--shard", help="Make shard i of n (i/n); defaults from SLURM_ARRAY_TASK_ID / _COUNT.")] = None,
+) -> None:
+    """Alg. 1: sampling-based MPC labels (t, x, V) with their optimal trajectories."""
+    cfg = _config(system, config, profile, set_, seed, device)
+    if shard is None and "SLURM_ARRAY_TASK_ID" in os.environ and "SLURM_ARRAY_TASK_COUNT" in os.environ:
+        shard = f"{os.environ['SLURM_ARRAY_TASK_ID']}/{os.environ['SLURM_ARRAY_TASK_COUNT']}"
+    sh = stages.parse_shard(shard)
+    name = f"mpc.shard{sh[0]}of{sh[1]}.h5" if sh else "mpc.h5"
+    path = stages.gen_mpc(cfg, _default(config, cfg, profile, name, out), sh)
+    from reachcli.artifacts import read_attrs
+
+    a = read_attrs(path)
+    rate = a["num_states"] / max(a["seconds"], 1e-9)
+    _done(path, f"{a['num_labels']} labels from {a['num_states']} states in {a['seconds']:.2f} s "
+                f"({rate:,.0f} states/s)")
+
+
+@app.command("bootstrap")
+def bootstrap_cmd(
+    system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
+    seed: SeedOpt = None, device: DeviceOpt = None, out: OutOpt = None, input: InputOpt = None,
+) -> None:
+    """Remark 2: more labels along each optimal trajectory of a gen-mpc label set."""
+    cfg = _config(system, config, profile, set_, seed, device)
+    src = _default(config, cfg, profile, "mpc.h5", input)
+    path = stages.bootstrap(cfg, src, _default(config, cfg, profile, "boot.h5", out))
+    from reachcli.artifacts import read_attrs
+
+    a = read_attrs(path)
+    _done(path, f"{a['num_labels']} labels bootstrapped from {a['num_states']} trajectories of {src}")
+
+
+@app.command("ground-truth")
+def ground_truth_cmd(
+    system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
+    seed: SeedOpt = None, device: DeviceOpt = None, out: OutOpt = None,
+) -> None:
+    """Grid solution of the HJB-VI (WENO5, Lax-Friedrichs, TVD-RK3) for systems of up to 4 dimensions."""
+    cfg = _config(system, config, profile, set_, seed, device)
+    path = stages.ground_truth(cfg, _default(config, cfg, profile, "groundtruth.h5", out))
+    from reachcli.artifacts import read_attrs
+
+    s = read_attrs(path)["solver"]
+    _done(path, f"grid {'x'.join(map(str, s['grid_shape']))}, {s['steps']} steps in {s['seconds']:.1f} s")
+
+
+def _later(stage: str, issue: str):
+    def command(
+        system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
+        seed: SeedOpt = None, device: DeviceOpt = None, out: OutOpt = None, input: InputOpt = None,
+    ) -> None:
+        raise ReachError(f"reach {stage}: not implemented yet ({issue}); nothing was written")
+
+    return command
+
+
+_LATER = {
+    "pretrain": ("Supervised fit of V = l(x) + (T - t) NN(x, t) to a label set.", "the training-stages issue"),
+    "curriculum": ("HJB-VI residual + lambda * data loss over a growing time window, with refinement.",
+                   "the training-stages issue"),
+    "refine": ("New MPC labels with a learned V as terminal cost and policy (checkpoint + time window).",
+               "the training-stages issue"),
+    "finetune": ("False-positive-weighted data loss at t = 0, labels from the learned safe policy.",
+                 "the training-stages issue"),
+    "verify": ("Scenario / conformal correction delta, verified safe set and recovered volume.",
+               "the verification issue"),
+}
+for _name, (_help, _issue) in _LATER.items():
+    app.command(_name, help=f"{_help} [Not implemented yet: {_issue}.]")(_later(_name, _issue))
+
+
+@app.command("systems")
+def systems_cmd() -> None:
+    """List the built-in systems with their dimension, horizon and problem type."""
+    from systems import REGISTRY
+
+    typer.echo(f"{'name':<12} {'dim':>4} {'controls':>8} {'T':>6}  {'mode':<6} description")
+    for name, cls in sorted(REGISTRY.items()):
+        s = cls()
+        typer.echo(f"{name:<12} {s.state_dim:>4} {s.control_dim:>8} {s.horizon:>6g}  {s.mode:<6} {s.description}")
+
+
+@app.command("merge")
+def merge_cmd(
+    files: Annotated[list[Path], typer.Argument(help="The shard files of one gen-mpc run.")],
+    out: Annotated[Path, typer.Option("--out", help="The merged label set.")],
+) -> None:
+    """Join the label-set shards i/n of one gen-mpc run into the set the unsharded run makes."""
+    merged = merge_labels(files)
+    path = write_labels(out, merged)
+    _done(path, f"{len(merged)} labels from {len(files)} shards")
+
+
+@app.command("info")
+def info_cmd(file: Annotated[Path, typer.Argument(help="An artifact: label set or ground truth.")]) -> None:
+    """Print an artifact's attributes and the shapes and sizes of its datasets."""
+    attrs, rows = describe_file(file)
+    typer.echo(f"{file}  ({attrs.get('kind', '?')}, {file.stat().st_size / 1e6:.2f} MB)")
+    for k in sorted(attrs):
+        v = attrs[k]
+        if k == "config":
+            v = json.dumps(v, sort_keys=True)
+            v = v if len(v) < 200 else v[:197] + "..."
+        typer.echo(f"  {k:<22} {v}")
+    for name, shape, dtype, nbytes in rows:
+        typer.echo(f"  [{name}] {list(shape)} {dtype} {nbytes / 1e6:.2f} MB")
+
+
+def main() -> None:
+    """Console entry point: user errors become one line on stderr and exit code 2."""
+    try:
+        app(standalone_mode=False)
+    except ReachError as e:
+        typer.echo(f"reach: error: {e}", err=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        typer.echo("reach: interrupted; no partial output was left", err=True)
+        sys.exit(130)
+    except SystemExit:
+        raise
+    except Exception as e:  # click usage errors and the like
+        import click
+
+        if isinstance(e, click.exceptions.ClickException):
+            e.show()
+            sys.exit(e.exit_code)
+        if isinstance(e, click.exceptions.Abort):
+            sys.exit(1)
+        raise
+
+
+if __name__ == "__main__":
+    main()

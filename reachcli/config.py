@@ -1,0 +1,245 @@
+"""Configuration: ``pipelines/<case>.yaml`` + ``--profile`` + ``--set key=value`` -> plain dataclasses.
+
+A pipeline file holds every stage's parameters at the top level and a ``profiles`` mapping whose
+entries override them (``paper``, ``cpu``, ``smoke``). Unknown keys and values of the wrong type
+are errors that name the key and the file.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Union
+
+import yaml
+
+from reachcli.errors import ReachError
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+PIPELINES_DIR = REPO_ROOT / "pipelines"
+
+
+@dataclass
+class MPCConfig:
+    """Alg. 1: sampling-based MPC labels (names follow the paper: N samples, R iterations, dt)."""
+
+    num_states: int = 300  # |D_MPC|, initial states
+    batch_size: int = 100  # states solved together; one horizon each under per_batch sampling
+    samples: int = 100  # N, perturbed control sequences per iteration
+    iterations: int = 10  # R, sampling iterations
+    dt: float = 0.02  # Euler step
+    perturbation: str = "gaussian"  # gaussian | uniform (Remark 3)
+    update: str = "best"  # best | weighted (Remark 3; weighted = MPPI-style softmax mean)
+    temperature: float = 0.1  # softmax temperature of the weighted update
+    noise_std: list[float] | None = None  # per control dimension; None = the system's default
+    nominal: list[float] | None = None  # constant nominal control; None = the system's default
+    horizon: float | None = None  # longest MPC horizon T_gen in seconds; None = the system's T
+    time_margin: float = 0.1  # random horizons up to (1 + margin) * T_gen, as the reference
+    horizon_sampling: str = "per_batch"  # per_batch (reference: first batch full) | per_state
+    warm_start_fraction: float = 0.4  # share of R spent on the effective horizon with a terminal V
+    chunk_states: int = 1000  # memory chunk of states within a batch
+
+
+@dataclass
+class BootstrapConfig:
+    """Remark 2: labels along each optimal trajectory, up to its minimum of l."""
+
+    keep_initial: bool = False  # also keep initial states whose minimum is at step 0 (paper's text)
+    box_margin: float = 0.01  # drop labels whose state leaves the box by more than this
+
+
+@dataclass
+class GroundTruthConfig:
+    """Grid level-set solver of the HJB-VI (WENO5 / Lax-Friedrichs / TVD-RK3)."""
+
+    grid: list[int] = field(default_factory=lambda: [101, 101, 13])  # points per state dimension
+    domain: list[list[float]] | None = None  # per-dimension [low, high]; None = the box of interest
+    scheme: str = "weno5"  # weno5 | eno2 | upwind1
+    dissipation: str = "global"  # global | local Lax-Friedrichs
+    integrator: str = "tvd_rk3"  # tvd_rk3 | euler
+    cfl: float = 0.75
+    save_every: float = 0.1  # seconds between stored value slices
+    dtype: str = "float32"  # float32 | float64
+    compile: bool = True  # torch.compile the solver step (about 10x faster on a CPU; eager on failure)
+
+
+@dataclass
+class Config:
+    """A whole pipeline: the system and every stage's parameters."""
+
+    system: str = "drone2d"
+    system_params: dict = field(default_factory=dict)
+    seed: int = 0
+    device: str = "cpu"
+    mpc: MPCConfig = field(default_factory=MPCConfig)
+    bootstrap: BootstrapConfig = field(default_factory=BootstrapConfig)
+    ground_truth: GroundTruthConfig = field(default_factory=GroundTruthConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def digest(self) -> str:
+        """A short hash of the resolved configuration, recorded as provenance."""
+        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+# ---- building dataclasses from plain data, with type checks -----------------------------------
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, key, source)
+            except ReachError as e:
+                errors.append(e)
+        raise errors[0]
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ReachError(f"{source}: config key '{key}' must be a mapping, got {value!r}")
+        return build(tp, value, source, prefix=key + ".")
+    if origin is list:
+        if not isinstance(value, list | tuple):
+            raise ReachError(f"{source}: config key '{key}' must be a list, got {value!r}")
+        (arg,) = typing.get_args(tp) or (Any,)
+        return [_coerce(v, arg, f"{key}[{i}]", source) for i, v in enumerate(value)]
+    if tp is Any:
+        return value
+    if tp is dict or origin is dict:
+        if not isinstance(value, dict):
+            raise ReachError(f"{source}: config key '{key}' must be a mapping, got {value!r}")
+        return dict(value)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ReachError(f"{source}: config key '{key}' must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ReachError(f"{source}: config key '{key}' must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ReachError(f"{source}: config key '{key}' must be a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ReachError(f"{source}: config key '{key}' must be a string, got {value!r}")
+        return value
+    raise ReachError(f"{source}: config key '{key}' has an unsupported type {_type_name(tp)}")
+
+
+def build(cls: type, data: dict, source: str, prefix: str = "") -> Any:
+    """A dataclass instance from a mapping; unknown keys and wrong types raise ReachError."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for k in data:
+        if k not in names:
+            raise ReachError(f"{source}: config key '{prefix}{k}' does not exist")
+    kwargs = {k: _coerce(v, hints[k], prefix + k, source) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+# ---- files, profiles and overrides ------------------------------------------------------------
+def _deep_merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def parse_set(items: list[str]) -> dict:
+    """``['mpc.samples=50', ...]`` -> nested dict; values are parsed as YAML scalars or lists."""
+    out: dict = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise ReachError(f"--set {item!r}: expected key=value (e.g. --set mpc.samples=50)")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else None
+        except yaml.YAMLError as e:
+            raise ReachError(f"--set {item!r}: cannot parse the value ({e.__class__.__name__})") from e
+        node = out
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ReachError(f"--set {item!r}: '{p}' is set both as a value and as a section")
+        node[parts[-1]] = value
+    return out
+
+
+def default_config_path(system: str) -> Path | None:
+    """``pipelines/<system>.yaml`` when it exists (registry names only)."""
+    path = PIPELINES_DIR / f"{system}.yaml"
+    return path if path.is_file() else None
+
+
+def read_yaml(path: Path) -> dict:
+    try:
+        text = Path(path).read_text()
+    except OSError as e:
+        raise ReachError(f"{path}: cannot read the config ({e.strerror})") from e
+    try:
+        data = yaml.safe_load(text) or {}
+    except yaml.YAMLError as e:
+        raise ReachError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from e
+    if not isinstance(data, dict):
+        raise ReachError(f"{path}: the config must be a mapping at the top level")
+    return data
+
+
+def load_config(
+    path: str | Path | None = None,
+    profile: str | None = None,
+    overrides: list[str] | None = None,
+    *,
+    system: str | None = None,
+    seed: int | None = None,
+    device: str | None = None,
+) -> Config:
+    """Resolve a Config from a pipeline file, one of its profiles, ``--set`` items and flags."""
+    if path is None and system is not None:
+        path = default_config_path(system)
+    data: dict = {}
+    source = str(path) if path is not None else "defaults"
+    if path is not None:
+        data = read_yaml(Path(path))
+    profiles = data.pop("profiles", {}) or {}
+    if not isinstance(profiles, dict):
+        raise ReachError(f"{source}: 'profiles' must be a mapping of profile name to overrides")
+    if profile is not None:
+        if profile not in profiles:
+            known = ", ".join(sorted(profiles)) or "none"
+            raise ReachError(f"{source}: no profile {profile!r} (profiles: {known})")
+        if not isinstance(profiles[profile], dict):
+            raise ReachError(f"{source}: profile {profile!r} must be a mapping")
+        data = _deep_merge(data, profiles[profile])
+    if overrides:
+        data = _deep_merge(data, parse_set(overrides))
+        source = f"{source} (with --set)"
+    if system is not None:
+        data["system"] = system
+    if seed is not None:
+        data["seed"] = seed
+    if device is not None:
+        data["device"] = device
+    return build(Config, data, source)

@@ -1,0 +1,238 @@
+"""Grid level-set solver of the HJB-VI in torch (CPU or GPU), for systems of up to 4 dimensions.
+
+The solver marches the time-to-go s = T - t from V(x, T) = l(x): dV/ds = H_LF(x, p-, p+), then
+V <- min(V, l) after every step (the VI's obstacle term; the same for avoid and reach, only H's
+direction differs). H_LF is the Lax-Friedrichs numerical Hamiltonian
+H(x, (p- + p+)/2) + sum_i alpha_i (p+_i - p-_i) / 2 with alpha_i >= max_u |f_i(x, u)|, the one-sided
+derivatives p-/p+ come from an upwind WENO5 (or ENO2 / first-order) scheme, the time steps are
+CFL-limited and integrated by the third-order TVD Runge-Kutta scheme. Pure functions, as in
+``hj_reachability``; boundaries are linear extrapolation "away from zero" (its default too).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from reachcli.config import GroundTruthConfig
+from reachcli.errors import ReachError
+from systems.base import System
+
+WENO_EPS = 1e-6
+
+
+# ---- grids -------------------------------------------------------------------------------------
+@dataclass
+class Grid:
+    """A tensor grid: per-dimension coordinate vectors; states as ``[*shape, d]`` on demand."""
+
+    axes: list[torch.Tensor]
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(len(a) for a in self.axes)
+
+    @property
+    def spacings(self) -> list[float]:
+        return [float(a[-1] - a[0]) / (len(a) - 1) if len(a) > 1 else 1.0 for a in self.axes]
+
+    def states(self) -> torch.Tensor:
+        return torch.stack(torch.meshgrid(*self.axes, indexing="ij"), -1)
+
+
+def make_grid(system: System, cfg: GroundTruthConfig, device, dtype) -> Grid:
+    """Uniform grid over ``cfg.domain`` (default: the system's box), ``cfg.grid`` points per dimension."""
+    n = system.state_dim
+    if n > 4:
+        raise ReachError(f"ground-truth: {system.name} has {n} dimensions; the grid solver handles up to 4")
+    if len(cfg.grid) != n:
+        raise ReachError(f"config key 'ground_truth.grid' needs {n} entries for {system.name}, got {len(cfg.grid)}")
+    domain = cfg.domain if cfg.domain is not None else system.state_bounds.tolist()
+    if len(domain) != n or any(len(d) != 2 or d[1] <= d[0] for d in domain):
+        raise ReachError(f"config key 'ground_truth.domain' needs {n} [low, high] pairs with low < high")
+    if any(k < 2 for k in cfg.grid):
+        raise ReachError("config key 'ground_truth.grid' needs at least 2 points per dimension")
+    axes = [torch.linspace(lo, hi, k, dtype=dtype, device=device) for (lo, hi), k in zip(domain, cfg.grid, strict=True)]
+    return Grid(axes)
+
+
+# ---- upwind first derivatives ------------------------------------------------------------------
+def pad_extrapolate(v: torch.Tensor, axis: int, width: int) -> torch.Tensor:
+    """Ghost cells by linear extrapolation whose slope points away from zero (keeps the boundary sign)."""
+    n = v.shape[axis]
+    first, second = v.narrow(axis, 0, 1), v.narrow(axis, 1, 1)
+    last, prev = v.narrow(axis, n - 1, 1), v.narrow(axis, n - 2, 1)
+    k = torch.arange(1, width + 1, dtype=v.dtype, device=v.device)
+    shape = [1] * v.ndim
+    shape[axis] = width
+    k = k.reshape(shape)
+    lo_slope = torch.sign(first) * (first - second).abs()
+    hi_slope = torch.sign(last) * (last - prev).abs()
+    lo = first + lo_slope * k.flip(axis)
+    hi = last + hi_slope * k
+    return torch.cat([lo, v, hi], axis)
+
+
+def upwind_derivatives(v: torch.Tensor, axis: int, dx: float, scheme: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Left- and right-biased first derivatives of ``v`` along ``axis``."""
+    width = {"upwind1": 1, "eno2": 2, "weno5": 3}[scheme]
+    p = pad_extrapolate(v, axis, width)
+    n = v.shape[axis]
+    d = (p.narrow(axis, 1, p.shape[axis] - 1) - p.narrow(axis, 0, p.shape[axis] - 1)) / dx  # len n + 2w - 1
+
+    def sl(start: int) -> torch.Tensor:
+        return d.narrow(axis, start, n)
+
+    if scheme == "upwind1":
+        return sl(0), sl(1)
+    if scheme == "eno2":
+        dd = d.narrow(axis, 1, d.shape[axis] - 1) - d.narrow(axis, 0, d.shape[axis] - 1)  # len n + 2
+        def ddsl(start: int) -> torch.Tensor:
+            return dd.narrow(axis, start, n)
+        # left: base D-_i = d[i+1]; curvature choice between dd[i] and dd[i+1]
+        left = sl(1) + 0.5 * torch.where(ddsl(0).abs() < ddsl(1).abs(), ddsl(0), ddsl(1))
+        right = sl(2) - 0.5 * torch.where(ddsl(1).abs() < ddsl(2).abs(), ddsl(1), ddsl(2))
+        return left, right
+    return _weno5(sl(0), sl(1), sl(2), sl(3), sl(4)), _weno5(sl(5), sl(4), sl(3), sl(2), sl(1))
+
+
+def _weno5(v1, v2, v3, v4, v5) -> torch.Tensor:
+    """Jiang-Shu WENO5 combination of the five one-sided differences (Osher & Fedkiw, Sec. 3.4)."""
+    p1 = v1 / 3 - 7 * v2 / 6 + 11 * v3 / 6
+    p2 = -v2 / 6 + 5 * v3 / 6 + v4 / 3
+    p3 = v3 / 3 + 5 * v4 / 6 - v5 / 6
+    s1 = 13 / 12 * (v1 - 2 * v2 + v3) ** 2 + 0.25 * (v1 - 4 * v2 + 3 * v3) ** 2
+    s2 = 13 / 12 * (v2 - 2 * v3 + v4) ** 2 + 0.25 * (v2 - v4) ** 2
+    s3 = 13 / 12 * (v3 - 2 * v4 + v5) ** 2 + 0.25 * (3 * v3 - 4 * v4 + v5) ** 2
+    a1 = 0.1 / (s1 + WENO_EPS) ** 2
+    a2 = 0.6 / (s2 + WENO_EPS) ** 2
+    a3 = 0.3 / (s3 + WENO_EPS) ** 2
+    return (a1 * p1 + a2 * p2 + a3 * p3) / (a1 + a2 + a3)
+
+
+# ---- the scheme --------------------------------------------------------------------------------
+def dissipation(system: System, states: torch.Tensor, mode: str) -> torch.Tensor:
+    """Lax-Friedrichs coefficients alpha_i: per grid point (local) or their max over the grid (global)."""
+    alpha = system.max_abs_dynamics(states)
+    if mode == "global":
+        alpha = alpha.reshape(-1, alpha.shape[-1]).amax(0)
+    return alpha
+
+
+def hamiltonian_rate(
+    system: System, states: torch.Tensor, v: torch.Tensor, spacings: list[float], alpha: torch.Tensor,
+    scheme: str, active: list[int],
+) -> torch.Tensor:
+    """dV/ds = H(x, (p- + p+)/2) + sum_i alpha_i (p+_i - p-_i)/2 (s = time-to-go)."""
+    p_mean = torch.zeros_like(states)
+    diss = torch.zeros_like(v)
+    for i in active:
+        left, right = upwind_derivatives(v, i, spacings[i], scheme)
+        p_mean[..., i] = 0.5 * (left + right)
+        a = alpha[..., i]
+        diss = diss + 0.5 * a * (right - left)
+    return system.hamiltonian(states, p_mean) + diss
+
+
+def max_step(alpha: torch.Tensor, spacings: list[float], cfl: float) -> float:
+    """The CFL-limited time step: cfl / max_x sum_i alpha_i / dx_i."""
+    inv = torch.tensor([1.0 / s for s in spacings], dtype=alpha.dtype, device=alpha.device)
+    rate = (alpha * inv).sum(-1).max()
+    return cfl / float(rate) if float(rate) > 0 else math.inf
+
+
+def compiled(fn: Callable) -> Callable:
+    """``torch.compile`` of a solver step (about 10x faster on a CPU), falling back to eager on failure."""
+    try:
+        cfn = torch.compile(fn, dynamic=False)
+    except Exception:  # noqa: BLE001 - no compiler backend here: run eager
+        return fn
+    state = {"ok": True}
+
+    def run(*args):
+        if state["ok"]:
+            try:
+                return cfn(*args)
+            except Exception as e:  # noqa: BLE001
+                state["ok"] = False
+                from reachcli.progress import console
+
+                console.print(f"[yellow]torch.compile failed ({type(e).__name__}); running eager[/]")
+        return fn(*args)
+
+    return run
+
+
+def solve(
+    system: System,
+    grid: Grid,
+    cfg: GroundTruthConfig,
+    on_step: Callable[[float, int], None] | None = None,
+    obstacle: bool = True,
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """V on the grid at the stored times (paper clock, descending from T to 0) and solver statistics.
+
+    ``obstacle=False`` drops the min with l: the value of the terminal cost alone (used by
+    decompositions that need the value of reaching the target exactly at a time).
+    """
+    if cfg.scheme not in ("weno5", "eno2", "upwind1"):
+        raise ReachError(f"config key 'ground_truth.scheme' must be weno5, eno2 or upwind1, got {cfg.scheme!r}")
+    if cfg.dissipation not in ("global", "local"):
+        raise ReachError("config key 'ground_truth.dissipation' must be global or local")
+    if cfg.integrator not in ("tvd_rk3", "euler"):
+        raise ReachError("config key 'ground_truth.integrator' must be tvd_rk3 or euler")
+    if not 0 < cfg.cfl <= 1:
+        raise ReachError("config key 'ground_truth.cfl' must be in (0, 1]")
+    states = grid.states()
+    target = system.boundary(states)
+    alpha = dissipation(system, states, cfg.dissipation)
+    spacings = grid.spacings
+    active = [i for i in range(system.state_dim) if float(alpha[..., i].max()) > 0]
+    if cfg.dissipation == "local":
+        alpha_cfl = alpha
+    else:
+        alpha_cfl = alpha.reshape(1, -1)
+    dt_max = max_step(alpha_cfl, spacings, cfg.cfl)
+    big_t = float(system.horizon)
+    n_save = max(1, int(round(big_t / cfg.save_every)))
+    save_s = np.linspace(0.0, big_t, n_save + 1)  # time-to-go of stored slices
+
+    def rate(v: torch.Tensor) -> torch.Tensor:
+        return hamiltonian_rate(system, states, v, spacings, alpha, cfg.scheme, active)
+
+    def step(v: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
+        if cfg.integrator == "euler":
+            v_new = v + dt * rate(v)
+        else:
+            v1 = v + dt * rate(v)
+            v2 = 0.75 * v + 0.25 * (v1 + dt * rate(v1))
+            v_new = v / 3 + 2 / 3 * (v2 + dt * rate(v2))
+        return torch.minimum(v_new, target) if obstacle else v_new
+
+    step_fn = compiled(step) if cfg.compile else step
+    v = target.clone()
+    out = [v.cpu().numpy().copy()]
+    s, steps = 0.0, 0
+    start = time.perf_counter()
+    for s_next in save_s[1:]:
+        while s < s_next - 1e-12:
+            dt = min(dt_max, s_next - s)
+            v = step_fn(v, torch.tensor(dt, dtype=v.dtype, device=v.device))
+            if steps % 50 == 0 and not bool(torch.isfinite(v).all()):
+                raise ReachError(f"ground-truth: the solution became non-finite at time-to-go {s:.4f}")
+            s += dt
+            steps += 1
+            if on_step is not None:
+                on_step(s, steps)
+        if not bool(torch.isfinite(v).all()):
+            raise ReachError(f"ground-truth: the solution became non-finite by time-to-go {s:.4f}")
+        out.append(v.cpu().numpy().copy())
+    stats = {"steps": steps, "max_dt": dt_max, "seconds": time.perf_counter() - start,
+             "grid_shape": list(grid.shape)}
+    times = big_t - save_s  # paper clock: T, ..., 0
+    return times, np.stack(out), stats

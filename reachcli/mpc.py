@@ -1,0 +1,404 @@
+"""Alg. 1 of the paper: sampling-based MPC labels of the safety value, batched over states and samples.
+
+For a batch of initial states ``x0 [B, n]`` with per-state horizons of ``k`` Euler steps (ending at
+T), R iterations each sample N control sequences around the nominal (sample 0 *is* the nominal,
+Remark 1, so the value never falls), roll all ``B x N`` of them out together and keep the best
+(or a softmax-weighted mean, Remark 3). The label is the cost ``min_h l(x_h)`` of the best concrete
+sequence: an under-approximation of V for avoid problems. The only Python loop is over time steps.
+
+With a value function (refinement, spec section 2), the first ``floor(0.4 R)`` iterations optimise
+only the effective horizon up to ``t_switch`` with ``V(x, t_switch)`` as terminal cost and continue
+the nominal with the learned policy; the remaining iterations score full-horizon trajectory costs.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from reachcli.config import MPCConfig
+from reachcli.errors import ReachError
+from systems.base import System
+
+INF = float("inf")
+
+
+# ---- building blocks --------------------------------------------------------------------------
+def euler_step(system: System, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
+    """One forward-Euler step, made canonical (angles wrapped, quaternions renormalised)."""
+    return system.wrap_state(x + dt * system.dynamics(x, u))
+
+
+def clip_to_box(system: System, x: torch.Tensor) -> torch.Tensor:
+    """States clipped to the box of interest (where a learned value function is queried)."""
+    sb = system.state_bounds.to(x)
+    return torch.maximum(torch.minimum(x, sb[:, 1]), sb[:, 0])
+
+
+def rollout_cost(
+    system: System,
+    x0: torch.Tensor,
+    controls: torch.Tensor,
+    steps: torch.Tensor,
+    dt: float,
+    terminal: Callable[[torch.Tensor], torch.Tensor] | None = None,
+) -> torch.Tensor:
+    """Cost ``min_{h <= k} l(x_h)`` of time-major control sequences ``[H, ..., m]`` from ``x0 [..., n]``.
+
+    ``steps [...]`` is each sequence's own horizon k <= H (later controls are ignored). With
+    ``terminal``, the cost is also min-ed with ``terminal(x_k)``.
+    """
+    x = x0
+    cost = system.boundary(x0)
+    x_end = x0
+    k_min = int(steps.min())
+    clamp = system.state_dependent_controls
+    for h in range(controls.shape[0]):
+        u = controls[h]
+        if clamp:
+            u = system.clamp_control(x, u)
+        x = euler_step(system, x, u, dt)
+        if h < k_min:
+            cost = torch.minimum(cost, system.boundary(x))
+        else:
+            cost = torch.where(steps > h, torch.minimum(cost, system.boundary(x)), cost)
+        if terminal is not None and h + 1 >= k_min:
+            x_end = torch.where((steps == h + 1).unsqueeze(-1), x, x_end)
+    if terminal is not None:
+        cost = torch.minimum(cost, terminal(x_end))
+    return cost
+
+
+def rollout_trajectory(
+    system: System,
+    x0: torch.Tensor,
+    controls: torch.Tensor,
+    steps: torch.Tensor,
+    dt: float,
+    policy: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+    t0: torch.Tensor | None = None,
+    switch: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """States ``[B, H+1, n]`` and executed controls ``[B, H, m]``, NaN past each state's horizon.
+
+    With ``policy(t, x)``, steps ``h >= switch`` use the policy instead of ``controls``.
+    """
+    b, h_max, _ = controls.shape
+    xs = [x0]
+    us = []
+    x = x0
+    for h in range(h_max):
+        u = controls[:, h, :]
+        if policy is not None:
+            t = t0 + h * dt
+            u = torch.where((switch <= h).unsqueeze(-1), policy(t, clip_to_box(system, x)), u)
+        u = system.clamp_control(x, u)
+        x = euler_step(system, x, u, dt)
+        us.append(u)
+        xs.append(x)
+    traj_x, traj_u = torch.stack(xs, 1), torch.stack(us, 1)
+    idx = torch.arange(h_max + 1, device=x0.device)
+    traj_x = torch.where((idx[None, :] <= steps[:, None]).unsqueeze(-1), traj_x, math.nan)
+    traj_u = torch.where((idx[None, :h_max] < steps[:, None]).unsqueeze(-1), traj_u, math.nan)
+    return traj_x, traj_u
+
+
+class NoiseSource:
+    """Standard-normal or uniform noise from a fixed number of RNG streams, filled in parallel.
+
+    Torch's CPU samplers are single-threaded and the noise is most of the MPC's work, so each
+    stream fills its own slice of a reused buffer on a thread of its own. The streams are derived
+    from one generator, so the noise depends only on the seed, not on the thread count.
+    """
+
+    STREAMS = 2
+    _pool: ThreadPoolExecutor | None = None
+
+    def __init__(self, generator: torch.Generator) -> None:
+        device = generator.device
+        seeds = torch.randint(0, 2**62, (self.STREAMS,), generator=generator, device=device).tolist()
+        self.gens = []
+        for sd in seeds:
+            g = torch.Generator(device=device)
+            g.manual_seed(int(sd))
+            self.gens.append(g)
+        self.buf: torch.Tensor | None = None
+
+    def fill(self, shape: tuple[int, ...], kind: str, dtype, device) -> torch.Tensor:
+        if self.buf is None or tuple(self.buf.shape) != shape or self.buf.dtype != dtype:
+            self.buf = torch.empty(shape, dtype=dtype, device=device)
+        parts = self.buf.chunk(self.STREAMS, 0)
+
+        def job(i: int) -> None:
+            if kind == "gaussian":
+                parts[i].normal_(generator=self.gens[i])
+            else:
+                parts[i].uniform_(-math.sqrt(3.0), math.sqrt(3.0), generator=self.gens[i])
+
+        if self.buf.device.type == "cpu":
+            if NoiseSource._pool is None:
+                NoiseSource._pool = ThreadPoolExecutor(self.STREAMS)
+            list(NoiseSource._pool.map(job, range(len(parts))))
+        else:
+            for i in range(len(parts)):
+                job(i)
+        return self.buf
+
+
+def perturb(nominal: torch.Tensor, cfg: MPCConfig, std: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
+            noise: NoiseSource) -> torch.Tensor:
+    """N perturbed copies ``[H, B, N, m]`` of a time-major ``nominal [H, B, m]``; copy 0 is the nominal.
+
+    Gaussian or uniform (same standard deviation) noise, then clipped to the control box.
+    """
+    h, b, m = nominal.shape
+    u = noise.fill((h, b, cfg.samples, m), cfg.perturbation, nominal.dtype, nominal.device)
+    u.mul_(std).add_(nominal.unsqueeze(2))
+    u = torch.clamp_(u, lo, hi) if m > 1 else torch.clamp_(u, float(lo), float(hi))
+    u[:, :, 0] = nominal
+    return u
+
+
+def optimize(
+    system: System,
+    x0: torch.Tensor,
+    steps: torch.Tensor,
+    nominal: torch.Tensor,
+    cfg: MPCConfig,
+    iterations: int,
+    generator: torch.Generator,
+    terminal: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    history: list | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """R sampling iterations from ``nominal [B, H, m]``; the best sequence ``[B, H, m]`` and its cost."""
+    b, h, m = nominal.shape
+    s = system.sign
+    cb = system.control_bounds.to(nominal)
+    lo, hi = cb[:, 0], cb[:, 1]
+    std = torch.as_tensor(noise_std(system, cfg), dtype=nominal.dtype, device=nominal.device)
+    nom = nominal.transpose(0, 1).contiguous()  # time-major [H, B, m]
+    best_u = nom
+    best_j = torch.full((b,), -s * INF, dtype=nominal.dtype, device=nominal.device)
+    xs = x0.unsqueeze(1).expand(b, cfg.samples, x0.shape[-1])
+    ks = steps.unsqueeze(1).expand(b, cfg.samples)
+    term = None
+    if terminal is not None:
+        def term(xe: torch.Tensor) -> torch.Tensor:
+            return terminal(xe.reshape(-1, xe.shape[-1])).reshape(xe.shape[:-1])
+    rows = torch.arange(b, device=nominal.device)
+    noise = NoiseSource(generator)
+    for _ in range(iterations):
+        u = perturb(nom, cfg, std, lo, hi, noise)
+        j = rollout_cost(system, xs, u, ks, cfg.dt, term)
+        j_top, idx = (s * j).max(1)
+        j_top = s * j_top
+        u_top = u[:, rows, idx]
+        better = s * j_top > s * best_j
+        best_j = torch.where(better, j_top, best_j)
+        best_u = torch.where(better[None, :, None], u_top, best_u)
+        if cfg.update == "weighted":
+            w = torch.softmax(s * (j - j_top.unsqueeze(1)) / cfg.temperature, 1)
+            nom = torch.clamp((w[None, :, :, None] * u).sum(2), lo, hi)
+        else:
+            nom = best_u
+        if history is not None:
+            history.append(best_j.clone())
+    return best_u.transpose(0, 1).contiguous(), best_j
+
+
+def noise_std(system: System, cfg: MPCConfig) -> list[float]:
+    std = cfg.noise_std if cfg.noise_std is not None else system.mpc_noise_std()
+    if len(std) == 1 and system.control_dim > 1:
+        std = std * system.control_dim
+    if len(std) != system.control_dim:
+        raise ReachError(f"config key 'mpc.noise_std' needs {system.control_dim} values, got {len(std)}")
+    return [float(v) for v in std]
+
+
+def nominal_controls(system: System, cfg: MPCConfig, x0: torch.Tensor, h: int) -> torch.Tensor:
+    """The starting nominal ``[B, H, m]``: the config's constant, or the system's default at x0."""
+    if cfg.nominal is not None:
+        if len(cfg.nominal) != system.control_dim:
+            raise ReachError(f"config key 'mpc.nominal' needs {system.control_dim} values")
+        u = torch.tensor(cfg.nominal, dtype=x0.dtype, device=x0.device).expand(x0.shape[0], -1)
+    else:
+        u = system.mpc_nominal_control(x0)
+    return system.clamp_control(x0, u).unsqueeze(1).expand(-1, h, -1).contiguous()
+
+
+# ---- a batch of labels ------------------------------------------------------------------------
+@dataclass
+class MPCBatch:
+    """One batch's result: initial times and states, labels and the best trajectories."""
+
+    t0: torch.Tensor  # [B]
+    x0: torch.Tensor  # [B, n]
+    v: torch.Tensor  # [B]
+    traj_x: torch.Tensor  # [B, H+1, n]
+    traj_u: torch.Tensor  # [B, H, m]
+
+
+def solve_batch(
+    system: System,
+    x0: torch.Tensor,
+    steps: torch.Tensor,
+    cfg: MPCConfig,
+    generator: torch.Generator,
+    value_fn=None,
+    t_switch: float | None = None,
+    history: list | None = None,
+) -> MPCBatch:
+    """MPC from ``x0 [B, n]`` at times ``T - steps * dt``; optional learned ``value_fn`` (refinement)."""
+    big_t = float(system.horizon)
+    dt = cfg.dt
+    h_max = int(steps.max())
+    t0 = big_t - steps.to(x0.dtype) * dt
+    nominal = nominal_controls(system, cfg, x0, h_max)
+    iters_full = cfg.iterations
+    switch = None
+    policy = None
+    if value_fn is not None:
+        if t_switch is None:
+            raise ValueError("a value function needs t_switch, the time where it takes over")
+        policy = value_fn.safe_control
+        warm = int(math.floor(cfg.warm_start_fraction * cfg.iterations))
+        iters_full = cfg.iterations - warm
+        switch = torch.ceil((t_switch - t0) / dt - 1e-6).clamp(min=0).long().clamp(max=steps)
+        t_end = t0 + switch.to(x0.dtype) * dt
+        if warm > 0 and bool((switch > 0).any()):
+            n_s = cfg.samples
+
+            def terminal(xe: torch.Tensor) -> torch.Tensor:
+                te = t_end.unsqueeze(1).expand(-1, n_s).reshape(-1)
+                return value_fn.value(te, clip_to_box(system, xe)).to(xe.dtype)
+
+            nominal, _ = optimize(system, x0, switch, nominal[:, : int(switch.max()) or 1], cfg, warm,
+                                  generator, terminal)
+            nominal = torch.cat([nominal, nominal_controls(system, cfg, x0, h_max)[:, nominal.shape[1]:]], 1)
+        # continue the nominal with the learned policy from the switch step on
+        _, nominal = rollout_trajectory(system, x0, nominal, steps, dt, policy, t0, switch)
+        nominal = torch.nan_to_num(nominal, nan=0.0)
+    best_u, _ = optimize(system, x0, steps, nominal, cfg, iters_full, generator, history=history)
+    traj_x, traj_u = rollout_trajectory(system, x0, best_u, steps, dt)
+    lx = system.boundary(torch.nan_to_num(traj_x, nan=0.0))
+    idx = torch.arange(h_max + 1, device=x0.device)
+    lx = torch.where(idx[None, :] <= steps[:, None], lx, INF)
+    v = lx.min(1).values
+    return MPCBatch(t0=t0, x0=x0, v=v, traj_x=traj_x, traj_u=traj_u)
+
+
+# ---- a whole label set, by batches (the unit of sharding) ------------------------------------
+def batch_generator(seed: int, batch: int, device) -> torch.Generator:
+    """An independent RNG per (seed, batch): any shard reproduces its batches of the full run."""
+    state = np.random.SeedSequence([int(seed), int(batch)]).generate_state(2, dtype=np.uint32)
+    g = torch.Generator(device=device)
+    g.manual_seed(int(state[0]) << 32 | int(state[1]))
+    return g
+
+
+def num_batches(cfg: MPCConfig) -> int:
+    return int(math.ceil(cfg.num_states / cfg.batch_size))
+
+
+def shard_batches(cfg: MPCConfig, shard: tuple[int, int]) -> range:
+    """The contiguous batches of shard ``i`` of ``n``."""
+    i, n = shard
+    nb = num_batches(cfg)
+    if not 0 <= i < n:
+        raise ReachError(f"--shard {i}/{n}: the index must be in 0..{n - 1}")
+    if n > nb:
+        raise ReachError(f"--shard {i}/{n}: only {nb} MPC batches to share (lower n or mpc.batch_size)")
+    return range(i * nb // n, (i + 1) * nb // n)
+
+
+def horizon_steps(system: System, cfg: MPCConfig, batch: int, size: int, g: torch.Generator,
+                  horizon: float | None = None) -> torch.Tensor:
+    """Per-state horizons in steps: the reference's batch-wise scheme or one per state."""
+    t_gen = horizon if horizon is not None else (cfg.horizon if cfg.horizon is not None else system.horizon)
+    full = max(1, int(math.ceil(t_gen / cfg.dt - 1e-6)))
+    k_max = max(1, int(math.floor((1.0 + cfg.time_margin) * t_gen / cfg.dt + 1e-6)))
+    if cfg.horizon_sampling == "per_state":
+        return torch.randint(1, k_max + 1, (size,), generator=g, device=g.device)
+    if batch == 0:
+        return torch.full((size,), full, dtype=torch.long, device=g.device)
+    k = int(torch.randint(1, k_max + 1, (1,), generator=g, device=g.device))
+    return torch.full((size,), k, dtype=torch.long, device=g.device)
+
+
+def validate(cfg: MPCConfig) -> None:
+    checks = [
+        (cfg.num_states >= 1, "mpc.num_states", "must be >= 1"),
+        (cfg.batch_size >= 1, "mpc.batch_size", "must be >= 1"),
+        (cfg.samples >= 1, "mpc.samples", "must be >= 1"),
+        (cfg.iterations >= 1, "mpc.iterations", "must be >= 1"),
+        (cfg.dt > 0, "mpc.dt", "must be > 0"),
+        (cfg.chunk_states >= 1, "mpc.chunk_states", "must be >= 1"),
+        (cfg.perturbation in ("gaussian", "uniform"), "mpc.perturbation", "must be gaussian or uniform"),
+        (cfg.update in ("best", "weighted"), "mpc.update", "must be best or weighted"),
+        (cfg.horizon_sampling in ("per_batch", "per_state"), "mpc.horizon_sampling",
+         "must be per_batch or per_state"),
+        (0.0 <= cfg.warm_start_fraction <= 1.0, "mpc.warm_start_fraction", "must be in [0, 1]"),
+        (cfg.time_margin >= 0, "mpc.time_margin", "must be >= 0"),
+        (cfg.temperature > 0, "mpc.temperature", "must be > 0"),
+    ]
+    for ok, key, why in checks:
+        if not ok:
+            raise ReachError(f"config key '{key}' {why}")
+
+
+def generate(
+    system: System,
+    cfg: MPCConfig,
+    seed: int,
+    device: str | torch.device = "cpu",
+    batches: range | None = None,
+    value_fn=None,
+    t_switch: float | None = None,
+    horizon: float | None = None,
+    on_progress: Callable[[int], None] | None = None,
+) -> dict[str, np.ndarray]:
+    """Labels for the given batches (all by default): arrays t, x, v, traj_x, traj_u, traj_t0."""
+    validate(cfg)
+    device = torch.device(device)
+    batches = batches if batches is not None else range(num_batches(cfg))
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("t", "x", "v", "traj_x", "traj_u")}
+    start = time.perf_counter()
+    for b in batches:
+        g = batch_generator(seed, b, device)
+        size = min(cfg.batch_size, cfg.num_states - b * cfg.batch_size)
+        x0_all = system.sample_states(size, g, device=device)
+        steps_all = horizon_steps(system, cfg, b, size, g, horizon)
+        for c in range(0, size, cfg.chunk_states):
+            sl = slice(c, c + cfg.chunk_states)
+            res = solve_batch(system, x0_all[sl], steps_all[sl], cfg, g, value_fn, t_switch)
+            out["t"].append(res.t0.cpu().numpy())
+            out["x"].append(res.x0.cpu().numpy())
+            out["v"].append(res.v.cpu().numpy())
+            out["traj_x"].append(res.traj_x.cpu().numpy())
+            out["traj_u"].append(res.traj_u.cpu().numpy())
+            if on_progress is not None:
+                on_progress(int(res.t0.shape[0]))
+    h = max((a.shape[1] for a in out["traj_u"]), default=0)
+    pad = {
+        "traj_x": [np.pad(a, ((0, 0), (0, h + 1 - a.shape[1]), (0, 0)), constant_values=np.nan)
+                   for a in out["traj_x"]],
+        "traj_u": [np.pad(a, ((0, 0), (0, h - a.shape[1]), (0, 0)), constant_values=np.nan)
+                   for a in out["traj_u"]],
+    }
+    n, m = system.state_dim, system.control_dim
+    result = {
+        "t": np.concatenate(out["t"]) if out["t"] else np.zeros(0, np.float32),
+        "x": np.concatenate(out["x"]) if out["x"] else np.zeros((0, n), np.float32),
+        "v": np.concatenate(out["v"]) if out["v"] else np.zeros(0, np.float32),
+        "traj_x": np.concatenate(pad["traj_x"]) if out["x"] else np.zeros((0, 1, n), np.float32),
+        "traj_u": np.concatenate(pad["traj_u"]) if out["x"] else np.zeros((0, 0, m), np.float32),
+    }
+    result["traj_t0"] = result["t"].copy()
+    result["seconds"] = np.float64(time.perf_counter() - start)
+    return result

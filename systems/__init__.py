@@ -1,0 +1,39 @@
+"""Systems: the System base and the case studies; ``get_system`` resolves a name or ``pkg.mod:Class``."""
+
+from __future__ import annotations
+
+import importlib
+
+from systems.base import ControlAffineSystem, System
+from systems.drone2d import Drone2D
+
+REGISTRY: dict[str, type[System]] = {Drone2D.name: Drone2D}
+
+__all__ = ["REGISTRY", "ControlAffineSystem", "Drone2D", "System", "get_system", "system_class"]
+
+
+def system_class(spec: str) -> type[System]:
+    """The class named by a registry name or by ``package.module:ClassName``."""
+    if spec in REGISTRY:
+        return REGISTRY[spec]
+    if ":" not in spec:
+        known = ", ".join(sorted(REGISTRY))
+        raise ValueError(f"unknown system {spec!r} (known: {known}; or give package.module:ClassName)")
+    module_name, _, attr = spec.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as e:
+        raise ValueError(f"system {spec!r}: cannot import module {module_name!r} ({e})") from e
+    cls = getattr(module, attr, None)
+    if not (isinstance(cls, type) and issubclass(cls, System)):
+        raise ValueError(f"system {spec!r}: {attr!r} in {module_name!r} is not a System subclass")
+    return cls
+
+
+def get_system(spec: str, params: dict | None = None) -> System:
+    """Build a system from its name (or ``pkg.mod:Class``) and constructor parameters."""
+    cls = system_class(spec)
+    try:
+        return cls(**(params or {}))
+    except TypeError as e:
+        raise ValueError(f"system {spec!r}: bad system_params ({e})") from e

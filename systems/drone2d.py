@@ -1,0 +1,89 @@
+"""The paper's parameterized vertical drone (Sec. IV-A): state (z, v_z, K), avoid ground and ceiling."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from systems.base import ControlAffineSystem
+
+
+class Drone2D(ControlAffineSystem):
+    """dz = v_z, dv_z = K u - g, dK = 0, u in [-u_max, u_max]; l(x) = 1.5 - |z - 1.5|, T = 1.2 s."""
+
+    name = "drone2d"
+    state_names = ("z", "vz", "K")
+    control_names = ("u",)
+    mode = "avoid"
+    description = "parameterized vertical drone avoiding the ground (z=0) and the ceiling (z=3)"
+
+    def __init__(
+        self,
+        k_max: float = 12.0,
+        gravity: float = 9.8,
+        u_max: float = 1.0,
+        horizon: float = 1.2,
+        z_range: tuple[float, float] = (-0.5, 3.5),
+        vz_range: tuple[float, float] = (-4.0, 4.0),
+        nominal: str = "reference",
+    ) -> None:
+        if nominal not in ("reference", "hover"):
+            raise ValueError(f"drone2d: nominal must be 'reference' or 'hover', got {nominal!r}")
+        self.k_max, self.gravity, self.u_max = float(k_max), float(gravity), float(u_max)
+        self.horizon = float(horizon)
+        self.z_range, self.vz_range = tuple(map(float, z_range)), tuple(map(float, vz_range))
+        self.nominal = nominal
+        super().__init__()
+
+    def params(self) -> dict:
+        return {
+            "k_max": self.k_max, "gravity": self.gravity, "u_max": self.u_max, "horizon": self.horizon,
+            "z_range": list(self.z_range), "vz_range": list(self.vz_range), "nominal": self.nominal,
+        }
+
+    @property
+    def state_bounds(self) -> torch.Tensor:
+        return torch.tensor([self.z_range, self.vz_range, (0.0, self.k_max)], dtype=torch.float64)
+
+    @property
+    def control_bounds(self) -> torch.Tensor:
+        return torch.tensor([[-self.u_max, self.u_max]], dtype=torch.float64)
+
+    def open_loop_dynamics(self, x: torch.Tensor) -> torch.Tensor:
+        vz = x[..., 1]
+        zero = torch.zeros_like(vz)
+        return torch.stack([vz, zero - self.gravity, zero], -1)
+
+    def control_jacobian(self, x: torch.Tensor) -> torch.Tensor:
+        zero = torch.zeros_like(x[..., 2])
+        return torch.stack([zero, x[..., 2], zero], -1).unsqueeze(-1)
+
+    def dynamics(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        vz, k = x[..., 1], x[..., 2]
+        return torch.stack([vz, k * u[..., 0] - self.gravity, torch.zeros_like(vz)], -1)
+
+    def boundary(self, x: torch.Tensor) -> torch.Tensor:
+        return 1.5 - (x[..., 0] - 1.5).abs()
+
+    def hamiltonian(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        vz, k = x[..., 1], x[..., 2]
+        return p[..., 0] * vz - self.gravity * p[..., 1] + self.sign * self.u_max * (k * p[..., 1]).abs()
+
+    def optimal_control(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        s = self.sign * x[..., 2] * p[..., 1]
+        return torch.where(s >= 0, self.u_max, -self.u_max).unsqueeze(-1).to(x.dtype)
+
+    def max_abs_dynamics(self, x: torch.Tensor) -> torch.Tensor:
+        vz, k = x[..., 1], x[..., 2]
+        return torch.stack([vz.abs(), self.gravity + self.u_max * k.abs(), torch.zeros_like(vz)], -1)
+
+    def mpc_nominal_control(self, x: torch.Tensor) -> torch.Tensor:
+        """The reference's hover thrust at K = k_max for every state, or hover at the state's own K."""
+        if self.nominal == "reference":
+            return torch.full((*x.shape[:-1], 1), self.gravity / self.k_max, dtype=x.dtype, device=x.device)
+        u = self.gravity / x[..., 2:3].clamp_min(1e-6)
+        return u.clamp(-self.u_max, self.u_max)
+
+    def mpc_noise_std(self) -> list[float]:
+        return [math.sqrt(2.0)]
