@@ -27,17 +27,24 @@ bootstrap:
   box_margin: 0.01
 
 ground_truth:
-  grid: [161, 241, 25]    # z, vz, K
-  domain: [[-1.0, 4.0], [-12.0, 12.0], [0.0, 12.0]]
+  # z, vz, K. The domain holds every trajectory that starts in the box within T = 1.2 s (z from
+  # -12.4 to 9.9, |vz| up to 15.8), so no value inside the box leans on the grid's edge; K slices
+  # are independent (dK = 0), so K's spacing only matters for interpolation.
+  grid: [471, 341, 25]    # dz = 0.05, dvz = 0.1, dK = 0.5
+  domain: [[-13.0, 10.5], [-17.0, 17.0], [0.0, 12.0]]
   scheme: weno5
-  dissipation: global
+  dissipation: local
   integrator: tvd_rk3
   cfl: 0.75
   save_every: 0.1
   dtype: float32
+  store: box
+  compile: true
 
 profiles:
-  paper: {}
+  paper:
+    ground_truth:
+      grid: [941, 681, 49]  # dz = 0.025, dvz = 0.05, dK = 0.25 (a GPU's size)
   cpu:
     mpc:
       num_states: 1000
@@ -49,7 +56,5 @@ profiles:
       samples: 16
       iterations: 3
     ground_truth:
-      grid: [41, 49, 3]
-      domain: [[-1.0, 4.0], [-12.0, 12.0], [0.0, 12.0]]
-      save_every: 0.3
+      grid: [48, 35, 3]
       compile: false

@@ -66,6 +66,7 @@ class GroundTruthConfig:
     cfl: float = 0.75
     save_every: float = 0.1  # seconds between stored value slices
     dtype: str = "float32"  # float32 | float64
+    store: str = "box"  # box: keep V only on the grid points covering the box of interest | full
     compile: bool = True  # torch.compile the solver step (about 10x faster on a CPU; eager on failure)
 
 

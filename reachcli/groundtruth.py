@@ -146,6 +146,18 @@ def max_step(alpha: torch.Tensor, spacings: list[float], cfl: float) -> float:
     return cfl / float(rate) if float(rate) > 0 else math.inf
 
 
+def crop_to_box(system: System, axes: list[np.ndarray], values: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+    """Keep the grid points that cover the box of interest (one extra point each side, where there is one)."""
+    sb = system.state_bounds.numpy()
+    slices, new_axes = [slice(None)], []
+    for i, a in enumerate(axes):
+        lo = max(int(np.searchsorted(a, sb[i, 0], side="right")) - 2, 0)
+        hi = min(int(np.searchsorted(a, sb[i, 1], side="left")) + 2, len(a))
+        slices.append(slice(lo, hi))
+        new_axes.append(a[lo:hi])
+    return new_axes, values[tuple(slices)]
+
+
 def compiled(fn: Callable) -> Callable:
     """``torch.compile`` of a solver step (about 10x faster on a CPU), falling back to eager on failure."""
     try:

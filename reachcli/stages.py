@@ -144,4 +144,8 @@ def ground_truth(config: Config, out: str | Path) -> Path:
         "device": str(device),
     }
     axes = [a.cpu().numpy().astype(np.float64) for a in grid.axes]
+    if cfg.store == "box":
+        axes, values = gt.crop_to_box(system, axes, values)
+    elif cfg.store != "full":
+        raise ReachError("config key 'ground_truth.store' must be box or full")
     return write_groundtruth(out, axes, times, values, attrs)

@@ -1,0 +1,84 @@
+"""Artifacts: label-set round trip, schema checks, atomic writes, and shard merging."""
+
+import h5py
+import numpy as np
+import pytest
+
+from reachcli.artifacts import LabelSet, atomic_path, check_system, merge_labels, read_labels, write_labels
+from reachcli.errors import ReachError
+from systems import Drone2D
+
+
+def make_labels(n=10, names=("z", "vz", "K"), **attrs):
+    rng = np.random.default_rng(0)
+    base = {"system_name": "drone2d", "state_names": list(names), "horizon": 1.2, "mode": "avoid"}
+    return LabelSet(t=rng.random(n, dtype=np.float32), x=rng.random((n, len(names)), dtype=np.float32),
+                    v=rng.random(n, dtype=np.float32), attrs={**base, **attrs},
+                    traj_x=rng.random((n, 4, len(names)), dtype=np.float32),
+                    traj_u=rng.random((n, 3, 1), dtype=np.float32), traj_t0=rng.random(n, dtype=np.float32))
+
+
+def test_round_trip(tmp_path):
+    lab = make_labels(mpc={"samples": 100}, parents=["a.h5"])
+    path = write_labels(tmp_path / "l.h5", lab)
+    back = read_labels(path, Drone2D())
+    for name in ("t", "x", "v", "traj_x", "traj_u", "traj_t0"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(lab, name))
+    assert back.attrs["state_names"] == ["z", "vz", "K"]
+    assert back.attrs["mpc"] == {"samples": 100} and back.attrs["parents"] == ["a.h5"]
+    assert back.attrs["num_labels"] == 10 and back.attrs["kind"] == "labels"
+
+
+def test_schema_errors(tmp_path):
+    with pytest.raises(ReachError, match="no such file"):
+        read_labels(tmp_path / "none.h5")
+    good = write_labels(tmp_path / "good.h5", make_labels())
+    truncated = tmp_path / "trunc.h5"
+    truncated.write_bytes(good.read_bytes()[:1500])
+    with pytest.raises(ReachError, match="trunc.h5: not a readable HDF5 file"):
+        read_labels(truncated)
+    with h5py.File(tmp_path / "other.h5", "w") as f:
+        f.attrs["kind"] = "groundtruth"
+    with pytest.raises(ReachError, match="not a label set"):
+        read_labels(tmp_path / "other.h5")
+    with h5py.File(tmp_path / "nov.h5", "w") as f:
+        f.attrs["kind"] = "labels"
+        f["t"], f["x"] = np.zeros(3), np.zeros((3, 3))
+    with pytest.raises(ReachError, match="no dataset 'v'"):
+        read_labels(tmp_path / "nov.h5")
+
+
+def test_system_mismatch_is_named(tmp_path):
+    two_d = write_labels(tmp_path / "2d.h5", make_labels(names=("v", "z")))
+    with pytest.raises(ReachError, match=r"state names \['v', 'z'\] \(dimension 2\)"):
+        read_labels(two_d, Drone2D())
+    other = make_labels(system_name="quadrotor")
+    with pytest.raises(ReachError, match="made for system 'quadrotor'"):
+        check_system("x.h5", other.attrs, Drone2D())
+    with pytest.raises(ReachError, match="horizon 1.0 differs"):
+        check_system("x.h5", make_labels(horizon=1.0).attrs, Drone2D())
+
+
+def test_atomic_write_leaves_nothing_on_failure(tmp_path):
+    target = tmp_path / "out.h5"
+    target.write_text("old")
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+        tmp.write_text("half")
+        raise RuntimeError("killed")
+    assert target.read_text() == "old"
+    assert list(tmp_path.iterdir()) == [target]
+
+
+def test_merge_checks_the_shards(tmp_path):
+    a = write_labels(tmp_path / "a.h5", make_labels(shard="0/2", num_states=10, seed=0, config_digest="d"))
+    b = write_labels(tmp_path / "b.h5", make_labels(shard="1/2", num_states=10, seed=0, config_digest="d"))
+    merged = merge_labels([b, a])  # any order: shards are joined by index
+    assert len(merged) == 20 and merged.attrs["num_states"] == 20 and merged.attrs["shard"] == ""
+    with pytest.raises(ReachError, match=r"missing \[1\]"):
+        merge_labels([a])
+    c = write_labels(tmp_path / "c.h5", make_labels(shard="1/2", num_states=10, seed=1, config_digest="d"))
+    with pytest.raises(ReachError, match="differs .* in 'seed'"):
+        merge_labels([a, c])
+    d = write_labels(tmp_path / "d.h5", make_labels())
+    with pytest.raises(ReachError, match="not a shard"):
+        merge_labels([a, d])
