@@ -5,12 +5,18 @@ includes the compile, and a second solve) and eager (``ground_truth.compile=fals
 solution written by ``benchmarks/hj_compare_jax.py`` on the same grid, checks that the grid points coincide, and
 prints the largest and mean |V_ours - V_hj| at t = 0 (time-to-go 1.2 s) over the whole grid and inside the box of
 interest (z in [-0.5, 3.5], vz in [-4, 4], all K), the largest difference over every stored time, and the fraction
-of box points where the safe-set indicator V > 0 differs.
+of box points where the safe-set indicator V > 0 differs. torch.compile starts from an empty inductor cache unless
+``--warm-cache``; the compiled solves (global, then local) run one after another in one process.
 
 Two dissipation conventions are compared (see ``hj_compare_jax.py``): ours ``global`` (alpha maximised over the
 grid) against hj with that grid maximum, ours ``local`` (alpha per grid point) against hj's stock
-``global_lax_friedrichs`` (which is per grid point for control-affine dynamics), and the two defaults against each
-other. Run everything with ``benchmarks/hj_compare.sh [NZ NVZ NK]``, or this half alone (after the JAX half)::
+``global_lax_friedrichs`` (which is per grid point for control-affine dynamics), and ours ``global`` against hj's
+stock one (the same word, two conventions). The dissipation is pinned with ``--set``-style overrides
+(``pipelines/drone2d.yaml`` may choose either). ``--dtype float64`` (with the JAX half in x64 mode) separates
+scheme differences from float32 round-off.
+
+Run everything with ``benchmarks/hj_compare.sh [NZ NVZ NK [float32|float64]]``, or this half alone (after the
+JAX half)::
 
     .venv/bin/python benchmarks/hj_compare.py --grid 41 49 3 --npz /tmp/hj_drone2d.npz
 """
@@ -19,25 +25,32 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
+import tempfile
 import time
 
-import numpy as np
-import torch
+if "--warm-cache" not in sys.argv:  # a cold torch.compile: inductor's on-disk cache in a fresh folder
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="hj_compare_inductor_")
 
-from reachcli import groundtruth as gt
-from reachcli.config import load_config
-from systems import get_system
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from reachcli import groundtruth as gt  # noqa: E402
+from reachcli.config import load_config  # noqa: E402
+from systems import get_system  # noqa: E402
 
 DOMAIN = "[[-1, 4], [-12, 12], [0, 12]]"
 BOX = {0: (-0.5, 3.5), 1: (-4.0, 4.0)}  # z, vz: the box of interest (all K)
 
 
-def run_ours(grid: list[int], extra: list[str]) -> tuple[np.ndarray, np.ndarray, dict, float, gt.Grid]:
-    overrides = [f"ground_truth.grid=[{', '.join(map(str, grid))}]", f"ground_truth.domain={DOMAIN}", *extra]
+def run_ours(grid: list[int], dtype: str, extra: list[str]) -> tuple[np.ndarray, np.ndarray, dict, float, gt.Grid]:
+    """One ``groundtruth.solve`` on our grid and its wall time (grid set-up, compile and march)."""
+    overrides = [f"ground_truth.grid=[{', '.join(map(str, grid))}]", f"ground_truth.domain={DOMAIN}",
+                 f"ground_truth.dtype={dtype}", *extra]
     cfg = load_config("pipelines/drone2d.yaml", None, overrides).ground_truth
     system = get_system("drone2d")
     start = time.perf_counter()
-    g = gt.make_grid(system, cfg, "cpu", torch.float32)
+    g = gt.make_grid(system, cfg, "cpu", getattr(torch, cfg.dtype))
     times, values, stats = gt.solve(system, g, cfg)
     return times, values, stats, time.perf_counter() - start, g
 
@@ -66,17 +79,23 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--grid", type=int, nargs=3, default=[101, 161, 13], metavar=("NZ", "NVZ", "NK"))
     parser.add_argument("--npz", default="/tmp/hj_drone2d.npz", help="hj_compare_jax.py output (default: %(default)s)")
+    parser.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    parser.add_argument("--warm-cache", action="store_true",
+                        help="keep inductor's usual on-disk cache (default: a fresh one: the first compile is cold)")
     args = parser.parse_args()
     ref = np.load(args.npz)
     hj_values = {k[len("values_"):]: ref[k] for k in ref.files if k.startswith("values_")}
-    if list(hj_values["gridmax"].shape[1:]) != args.grid:
-        raise SystemExit(f"{args.npz} holds a {hj_values['gridmax'].shape[1:]} grid, not {args.grid}")
+    first = next(iter(hj_values.values()))
+    if list(first.shape[1:]) != args.grid or str(ref["dtype"]) != args.dtype:
+        raise SystemExit(f"{args.npz} holds a {first.shape[1:]} {ref['dtype']} grid, not {args.grid} {args.dtype}")
 
+    glob, local = "ground_truth.dissipation=global", "ground_truth.dissipation=local"
+    comp, eager = "ground_truth.compile=true", "ground_truth.compile=false"
     runs = {}
-    runs["global compiled, 1st"] = run_ours(args.grid, [])
-    runs["global compiled, 2nd"] = run_ours(args.grid, [])
-    runs["global eager"] = run_ours(args.grid, ["ground_truth.compile=false"])
-    runs["local compiled"] = run_ours(args.grid, ["ground_truth.dissipation=local"])
+    runs["global compiled, 1st"] = run_ours(args.grid, args.dtype, [glob, comp])
+    runs["global compiled, 2nd"] = run_ours(args.grid, args.dtype, [glob, comp])
+    runs["global eager"] = run_ours(args.grid, args.dtype, [glob, eager])
+    runs["local compiled"] = run_ours(args.grid, args.dtype, [local, comp])
 
     times, values, stats, _, g = runs["global compiled, 1st"]
     axes = [a.numpy() for a in g.axes]
@@ -84,13 +103,13 @@ def main() -> None:
     spacing_gap = max(abs(s - float(h)) for s, h in zip(g.spacings, ref["spacings"], strict=True))
     time_gap = float(np.abs((times[0] - times) - (-ref["hj_times"])).max())
     for name, run in runs.items():
-        if not np.array_equal(run[1], values) and name.startswith("global"):
+        if name.startswith("global") and not np.array_equal(run[1], values):
             print(f"note: '{name}' differs from the first compiled solve by {np.abs(run[1] - values).max():.3g}")
     mask = box_mask(axes)
 
     n = "x".join(map(str, args.grid))
     print(f"\ndrone2d, grid {n} ({np.prod(args.grid)} points, {stats['steps']} steps of dt {stats['max_dt']:.6f}),"
-          f" float32, CPU: {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads),"
+          f" {args.dtype}, CPU: {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads),"
           f" {', '.join(map(str, ref['versions']))}")
     print(f"grid points: max |ours - hj| = {point_gap:.3g}; spacings {spacing_gap:.3g};"
           f" stored times (time-to-go) {time_gap:.3g}")
@@ -104,7 +123,7 @@ def main() -> None:
 
     pairs = [("ours global vs hj gridmax (matched)", "global compiled, 1st", "gridmax"),
              ("ours local vs hj stock (matched)", "local compiled", "stock"),
-             ("ours global vs hj stock (defaults)", "global compiled, 1st", "stock")]
+             ("ours global vs hj stock (both named global)", "global compiled, 1st", "stock")]
     print("\n| comparison, t = 0 | max abs diff, grid | max abs diff, box | mean abs diff, box "
           "| max abs diff, all times | sign differs, box |\n|---|---|---|---|---|---|")
     for label, ours, hjname in pairs:

@@ -4,7 +4,8 @@ Measures the wall time of ``hj.solve`` (first call, which includes the JIT compi
 stores V at every stored time (every 0.1 s of time-to-go, 0 .. 1.2 s) in an ``.npz`` that
 ``benchmarks/hj_compare.py`` compares with our torch solver. Same scheme as ``reachcli.groundtruth``: WENO5
 (eps 1e-6), Lax-Friedrichs, TVD-RK3, CFL 0.75, ghost cells extrapolated away from zero, V <- min(V, l) after
-each full RK step (the ``value_postprocessor``), float32.
+each full RK step (the ``value_postprocessor``), float32 (``--dtype float64`` turns on JAX's x64 mode: a check that
+the two schemes agree to rounding, free of float32 round-off).
 
 Two dissipation variants are solved (``--dissipation``):
 
@@ -23,9 +24,12 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+if "float64" in sys.argv:  # must precede the first jax import
+    os.environ["JAX_ENABLE_X64"] = "1"
 
 import hj_reachability as hj  # noqa: E402
 import jax  # noqa: E402
@@ -78,6 +82,7 @@ def main() -> None:
     parser.add_argument("--grid", type=int, nargs=3, default=[101, 161, 13], metavar=("NZ", "NVZ", "NK"))
     parser.add_argument("--out", default="/tmp/hj_drone2d.npz", help="output .npz (default: %(default)s)")
     parser.add_argument("--dissipation", nargs="+", choices=sorted(DISSIPATION), default=["gridmax", "stock"])
+    parser.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     args = parser.parse_args()
 
     lo, hi = np.array(DOMAIN).T
@@ -85,13 +90,16 @@ def main() -> None:
     # extrapolate_away_from_zero and endpoint=True on every (non-periodic) axis: the points are linspace(lo, hi, n).
     assert all(bc is hj.boundary_conditions.extrapolate_away_from_zero for bc in grid.boundary_conditions)
     target = 1.5 - jnp.abs(grid.states[..., 0] - 1.5)
+    if target.dtype != jnp.dtype(args.dtype):
+        raise SystemExit(f"hj: the grid is {target.dtype}, not {args.dtype}")
     n_save = int(round(HORIZON / SAVE_EVERY))
     times = jnp.linspace(0.0, -HORIZON, n_save + 1)  # hj marches backward in (negative) time
     dynamics = Drone2D()
 
-    out = {"axis_%d" % i: np.asarray(c) for i, c in enumerate(grid.coordinate_vectors)}
+    out = {f"axis_{i}": np.asarray(c) for i, c in enumerate(grid.coordinate_vectors)}
     out["spacings"] = np.array([float(s) for s in grid.spacings])
     out["hj_times"] = np.asarray(times)
+    out["dtype"] = np.array(args.dtype)
     out["versions"] = np.array([f"hj_reachability {getattr(hj, '__version__', '?')}", f"jax {jax.__version__}",
                                 f"device {jax.devices()[0].device_kind}"])
     for name in args.dissipation:

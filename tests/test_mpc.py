@@ -110,7 +110,7 @@ def test_a_value_function_guides_the_nominal():
         def safe_control(self, t, x):
             return torch.ones(x.shape[0], 1, dtype=x.dtype)
 
-    cfg = small(num_states=100, batch_size=100, samples=8, iterations=5, noise_std=[1.0])
+    cfg = small(num_states=100, batch_size=100, samples=8, iterations=5, noise_std=[1.0], horizon_sampling="per_state")
     plain = mpc.generate(s, cfg, seed=2)
     guided = mpc.generate(s, cfg, seed=2, value_fn=Exact(), t_switch=0.5)
     v_true = s.analytic_value(torch.from_numpy(plain["t"]).double(), torch.from_numpy(plain["x"]).double()).numpy()

@@ -1,0 +1,115 @@
+"""The ``reach`` command end to end on the smoke profile, and one-line errors for bad input."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import PIPELINE, ROOT
+
+from reachcli.artifacts import read_labels
+
+STAGES = ["gen-mpc", "bootstrap", "pretrain", "curriculum", "refine", "finetune", "verify", "ground-truth"]
+
+
+def reach(*args, env=None, cwd=None):
+    full_env = {k: v for k, v in os.environ.items() if not k.startswith("SLURM_")}
+    full_env.update({"PYTHONPATH": str(Path(__file__).parent), "REACH_NO_PROGRESS": "1", **(env or {})})
+    return subprocess.run([sys.executable, "-m", "reachcli.cli", *map(str, args)], capture_output=True, text=True,
+                          env=full_env, cwd=cwd or ROOT, timeout=300)
+
+
+SMOKE = ("--config", PIPELINE, "--profile", "smoke")
+
+
+def test_help_lists_every_stage():
+    out = reach("--help")
+    assert out.returncode == 0
+    for name in [*STAGES, "systems", "merge", "info"]:
+        assert name in out.stdout
+    systems = reach("systems")
+    assert systems.returncode == 0 and "drone2d" in systems.stdout and "1.2" in systems.stdout
+
+
+def test_smoke_pipeline(tmp_path):
+    mpc, boot, gt = tmp_path / "mpc.h5", tmp_path / "boot.h5", tmp_path / "gt.h5"
+    r = reach("gen-mpc", *SMOKE, "--out", mpc)
+    assert r.returncode == 0, r.stderr
+    assert "wrote" in r.stdout and "states/s" in r.stdout
+    r = reach("bootstrap", *SMOKE, "--input", mpc, "--out", boot)
+    assert r.returncode == 0, r.stderr
+    labels = read_labels(boot)
+    assert len(labels) > 200 and labels.attrs["parents"] == [str(mpc)] and labels.attrs["stage"] == "bootstrap"
+    r = reach("ground-truth", *SMOKE, "--out", gt)
+    assert r.returncode == 0, r.stderr
+    info = reach("info", gt)
+    assert info.returncode == 0 and "groundtruth" in info.stdout and "[values]" in info.stdout
+    # same config and seed: the same labels
+    again = tmp_path / "again.h5"
+    assert reach("gen-mpc", *SMOKE, "--out", again).returncode == 0
+    np.testing.assert_array_equal(read_labels(again).v, read_labels(mpc).v)
+
+
+def test_shards_merge_to_the_unsharded_run(tmp_path):
+    full = tmp_path / "full.h5"
+    assert reach("gen-mpc", *SMOKE, "--out", full).returncode == 0
+    s0, s1 = tmp_path / "s0.h5", tmp_path / "s1.h5"
+    assert reach("gen-mpc", *SMOKE, "--shard", "0/2", "--out", s0).returncode == 0
+    # a cluster array job: the shard comes from SLURM's variables
+    r = reach("gen-mpc", *SMOKE, "--out", s1, env={"SLURM_ARRAY_TASK_ID": "1", "SLURM_ARRAY_TASK_COUNT": "2"})
+    assert r.returncode == 0, r.stderr
+    merged = tmp_path / "merged.h5"
+    r = reach("merge", s1, s0, "--out", merged)
+    assert r.returncode == 0, r.stderr
+    a, b = read_labels(merged), read_labels(full)
+    for name in ("t", "x", "v", "traj_x", "traj_u", "traj_t0"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+def one_line_error(r, *fragments):
+    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, r.stderr
+    for f in fragments:
+        assert f in lines[0], lines[0]
+
+
+@pytest.fixture(scope="module")
+def drone_labels(tmp_path_factory):
+    path = tmp_path_factory.mktemp("lab") / "mpc.h5"
+    assert reach("gen-mpc", *SMOKE, "--out", path).returncode == 0
+    return path
+
+
+@pytest.mark.parametrize("args, fragments", [
+    (("gen-mpc", "--system", "quadcopter"), ["unknown system 'quadcopter'"]),
+    (("gen-mpc", *SMOKE, "--set", "mpc.sampels=3"), ["drone2d.yaml", "'mpc.sampels' does not exist"]),
+    (("gen-mpc", *SMOKE, "--set", "mpc.samples=lots"), ["'mpc.samples' must be an integer"]),
+    (("gen-mpc", *SMOKE, "--shard", "3/2"), ["--shard 3/2"]),
+    (("gen-mpc", *SMOKE, "--shard", "x"), ["--shard 'x'"]),
+    (("gen-mpc", *SMOKE, "--profile", "huge"), ["no profile 'huge'"]),
+    (("gen-mpc", *SMOKE, "--device", "tpu"), ["--device 'tpu'"]),
+    (("pretrain", *SMOKE), ["not implemented yet"]),
+])
+def test_bad_input_is_one_line_and_writes_nothing(tmp_path, args, fragments):
+    out = tmp_path / "out.h5"
+    one_line_error(reach(*args, "--out", out), *fragments)
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_bad_label_sets(tmp_path, drone_labels):
+    out = tmp_path / "boot.h5"
+    out.write_text("precious")  # an existing artifact is never clobbered by a failed run
+    r = reach("bootstrap", "--system", "toy_systems:DoubleIntegrator", "--input", drone_labels, "--out", out)
+    one_line_error(r, "made for system 'drone2d'")
+    one_line_error(reach("bootstrap", *SMOKE, "--input", tmp_path / "none.h5", "--out", out), "no such file")
+    trunc = tmp_path / "trunc.h5"
+    trunc.write_bytes(drone_labels.read_bytes()[:2000])
+    one_line_error(reach("bootstrap", *SMOKE, "--input", trunc, "--out", out), "trunc.h5", "truncated")
+    boot = tmp_path / "b.h5"
+    assert reach("bootstrap", *SMOKE, "--input", drone_labels, "--out", boot).returncode == 0
+    one_line_error(reach("bootstrap", *SMOKE, "--input", boot, "--out", out), "no trajectories")
+    assert out.read_text() == "precious"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b.h5", "boot.h5", "trunc.h5"]
