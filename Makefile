@@ -5,9 +5,9 @@ PYTHON ?= python3
 VENV := .venv
 REACH := $(VENV)/bin/reach
 STAMP := $(VENV)/.installed
-FLAGS = --profile $(PROFILE) --device $(DEVICE)
 
 .PHONY: install test lint drone2d quadrotor f1tenth pubsub clean-artifacts help
+.SECONDARY:
 
 help:
 	@echo "make install | test | drone2d | quadrotor | f1tenth | pubsub  (PROFILE=$(PROFILE) DEVICE=$(DEVICE))"
@@ -28,21 +28,22 @@ test: $(STAMP)
 	$(VENV)/bin/pytest
 
 # ---- drone2d -------------------------------------------------------------------------------
+# Pattern rules: the profile is the directory name, so `make artifacts/drone2d/smoke/boot.h5` works
+# whatever PROFILE says. The venv is an order-only prerequisite: reinstalling redoes no stage.
 D2 := artifacts/drone2d/$(PROFILE)
-D2CFG := pipelines/drone2d.yaml
 
 drone2d: $(D2)/boot.h5 $(D2)/groundtruth.h5
-	@$(REACH) info $(D2)/boot.h5
-	@$(REACH) info $(D2)/groundtruth.h5
+	@$(REACH) info $(D2)/boot.h5 | grep -E "num_labels|num_states|seconds"
+	@$(REACH) info $(D2)/groundtruth.h5 | grep -E "solver"
 
-$(D2)/mpc.h5: $(D2CFG) $(STAMP)
-	$(REACH) gen-mpc --config $(D2CFG) $(FLAGS) --out $@
+artifacts/drone2d/%/mpc.h5: pipelines/drone2d.yaml | $(STAMP)
+	$(REACH) gen-mpc --config $< --profile $* --device $(DEVICE) --out $@
 
-$(D2)/boot.h5: $(D2)/mpc.h5
-	$(REACH) bootstrap --config $(D2CFG) $(FLAGS) --input $< --out $@
+artifacts/drone2d/%/boot.h5: artifacts/drone2d/%/mpc.h5 pipelines/drone2d.yaml | $(STAMP)
+	$(REACH) bootstrap --config pipelines/drone2d.yaml --profile $* --device $(DEVICE) --input $< --out $@
 
-$(D2)/groundtruth.h5: $(D2CFG) $(STAMP)
-	$(REACH) ground-truth --config $(D2CFG) $(FLAGS) --out $@
+artifacts/drone2d/%/groundtruth.h5: pipelines/drone2d.yaml | $(STAMP)
+	$(REACH) ground-truth --config $< --profile $* --device $(DEVICE) --out $@
 
 # ---- case studies of later issues ----------------------------------------------------------
 quadrotor f1tenth pubsub:
