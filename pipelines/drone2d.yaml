@@ -41,6 +41,48 @@ ground_truth:
   store: box
   compile: true
 
+model:
+  width: 128              # the drones use 128 (the paper's table: 512 for the others)
+  hidden_layers: 3
+  omega: 30.0
+  output_scale: 50.0      # value_var / 0.02 with value_var = 1
+
+train:
+  pde_points: 65000       # N_PDE (paper's table)
+  data_points: 10000      # N_MPC
+  lr: 2.0e-5
+  loss: l1
+  time_margin: 0.1
+  micro_batches: 1
+  checkpoint_every: 500
+  log_every: 50
+
+pretrain:
+  steps: 20000
+
+curriculum:
+  steps: 40000            # N_c
+  time_curriculum: true
+  use_data: true
+  refine: true
+  refine_every: 0.24      # H_R (the reference's value for the drones; the paper's text says 0.2)
+  lambda_init: 1.0
+  lambda_cap: 1.0e5
+  lambda_ema: 0.9
+  lambda_every: 1
+  importance: 1.0
+
+finetune:
+  steps: 10000
+  lr: 1.0e-6
+  lr_decay: 0.9997
+  lambda_fp: 100.0
+  num_states: 1000
+  batch_size: 100
+  dt: 0.005
+  keep_fraction: 0.6667
+  relabel_every: 20000
+
 profiles:
   paper:
     ground_truth:
@@ -49,12 +91,39 @@ profiles:
     mpc:
       num_states: 1000
       batch_size: 100
+    train:
+      pde_points: 8000
+      data_points: 2000
+      lr: 5.0e-5
+    pretrain:
+      steps: 2700
+    curriculum:
+      steps: 5400
+    finetune:
+      steps: 1350
   smoke:
     mpc:
       num_states: 40
       batch_size: 20
       samples: 16
       iterations: 3
+    model:
+      width: 32
+      hidden_layers: 2
+    train:
+      pde_points: 256
+      data_points: 64
+      checkpoint_every: 10
+      log_every: 5
+    pretrain:
+      steps: 20
+    curriculum:
+      steps: 40
+    finetune:
+      steps: 20
+      num_states: 40
+      batch_size: 20
+      dt: 0.01
     ground_truth:
       grid: [48, 35, 3]
       compile: false

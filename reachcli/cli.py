@@ -117,18 +117,79 @@ def _later(stage: str, issue: str):
 
 
 _LATER = {
-    "pretrain": ("Supervised fit of V = l(x) + (T - t) NN(x, t) to a label set.", "the training-stages issue"),
-    "curriculum": ("HJB-VI residual + lambda * data loss over a growing time window, with refinement.",
-                   "the training-stages issue"),
-    "refine": ("New MPC labels with a learned V as terminal cost and policy (checkpoint + time window).",
-               "the training-stages issue"),
-    "finetune": ("False-positive-weighted data loss at t = 0, labels from the learned safe policy.",
-                 "the training-stages issue"),
     "verify": ("Scenario / conformal correction delta, verified safe set and recovered volume.",
                "the verification issue"),
 }
 for _name, (_help, _issue) in _LATER.items():
     app.command(_name, help=f"{_help} [Not implemented yet: {_issue}.]")(_later(_name, _issue))
+
+CheckpointOpt = Annotated[Path | None, typer.Option("--checkpoint", help="Checkpoint to start from.")]
+
+
+def _ckpt_summary(path: Path) -> str:
+    from reachcli.train import load_checkpoint
+
+    ck = load_checkpoint(path)
+    return f"{ck['phase']} step {ck['step']}, lambda {ck['lambda']:.4g}, {ck.get('refinements', 0)} refinements"
+
+
+@app.command("pretrain")
+def pretrain_cmd(
+    system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
+    seed: SeedOpt = None, device: DeviceOpt = None, out: OutOpt = None, input: InputOpt = None,
+) -> None:
+    """Supervised fit of V = l(x) + (T - t) NN(x, t) to a label set (resumes an interrupted run)."""
+    cfg = _config(system, config, profile, set_, seed, device)
+    src = _default(config, cfg, profile, "boot.h5", input)
+    path = stages.pretrain(cfg, src, _default(config, cfg, profile, "pretrain.pt", out))
+    _done(path, _ckpt_summary(path))
+
+
+@app.command("curriculum")
+def curriculum_cmd(
+    system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
+    seed: SeedOpt = None, device: DeviceOpt = None, out: OutOpt = None, input: InputOpt = None,
+    checkpoint: CheckpointOpt = None,
+    from_time: Annotated[float | None, typer.Option("--from-time", help="Window start this segment begins at.")] = None,
+    to_time: Annotated[float | None, typer.Option("--to-time", help="Stop once the window is below this t.")] = None,
+) -> None:
+    """HJB-VI residual + lambda x data loss over a window growing from [T, T] to [0, T], with refinement."""
+    cfg = _config(system, config, profile, set_, seed, device)
+    init = checkpoint if checkpoint is not None else _default(config, cfg, profile, "pretrain.pt", None)
+    init = init if init.exists() or checkpoint is not None else None
+    if input is None and init is None:
+        input = _default(config, cfg, profile, "boot.h5", None)
+    path = stages.curriculum(cfg, input, init, _default(config, cfg, profile, "curriculum.pt", out), from_time, to_time)
+    _done(path, _ckpt_summary(path))
+
+
+@app.command("refine")
+def refine_cmd(
+    system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
+    seed: SeedOpt = None, device: DeviceOpt = None, out: OutOpt = None, checkpoint: CheckpointOpt = None,
+    time_: Annotated[float | None, typer.Option("--time", help="Window start (default: the checkpoint's).")] = None,
+) -> None:
+    """New MPC labels with a learned V as terminal cost and policy (checkpoint + window -> label set)."""
+    cfg = _config(system, config, profile, set_, seed, device)
+    if checkpoint is None:
+        raise ReachError("refine: give the learned value function with --checkpoint")
+    path = stages.refine(cfg, checkpoint, _default(config, cfg, profile, "refine.h5", out), time_)
+    from reachcli.artifacts import read_attrs
+
+    a = read_attrs(path)
+    _done(path, f"{a['num_labels']} labels (refinement {a['refinement']}, window from t = {a['t_switch']:.3f})")
+
+
+@app.command("finetune")
+def finetune_cmd(
+    system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
+    seed: SeedOpt = None, device: DeviceOpt = None, out: OutOpt = None, checkpoint: CheckpointOpt = None,
+) -> None:
+    """False-positive-weighted data loss at t = 0 on labels from the learned safe policy."""
+    cfg = _config(system, config, profile, set_, seed, device)
+    init = checkpoint if checkpoint is not None else _default(config, cfg, profile, "curriculum.pt", None)
+    path = stages.finetune(cfg, init, _default(config, cfg, profile, "finetune.pt", out))
+    _done(path, _ckpt_summary(path))
 
 
 @app.command("systems")
@@ -154,8 +215,20 @@ def merge_cmd(
 
 
 @app.command("info")
-def info_cmd(file: Annotated[Path, typer.Argument(help="An artifact: label set or ground truth.")]) -> None:
-    """Print an artifact's attributes and the shapes and sizes of its datasets."""
+def info_cmd(file: Annotated[Path, typer.Argument(help="An artifact: label set, ground truth or checkpoint.")]) -> None:
+    """Print an artifact's attributes and the shapes and sizes of its datasets (a checkpoint's phase and step)."""
+    if file.suffix == ".pt" or file.name.endswith(".partial"):
+        from reachcli.train import load_checkpoint
+
+        ck = load_checkpoint(file)
+        typer.echo(f"{file}  (checkpoint, {file.stat().st_size / 1e6:.2f} MB)")
+        for k in ("phase", "step", "lambda", "refinements", "pending_refine", "labels_path", "history", "system",
+                  "system_name", "state_names", "horizon", "mode", "seed", "config_digest", "model_config"):
+            typer.echo(f"  {k:<22} {ck.get(k)}")
+        n = sum(v.numel() for v in ck["model"].values())
+        typer.echo(f"  {'parameters':<22} {n:,}")
+        typer.echo(f"  {'config':<22} {json.dumps(ck['config'], sort_keys=True)[:400]}")
+        return
     attrs, rows = describe_file(file)
     typer.echo(f"{file}  ({attrs.get('kind', '?')}, {file.stat().st_size / 1e6:.2f} MB)")
     for k in sorted(attrs):
@@ -180,13 +253,11 @@ def main() -> None:
         sys.exit(130)
     except SystemExit:
         raise
-    except Exception as e:  # click usage errors and the like
-        import click
-
-        if isinstance(e, click.exceptions.ClickException):
+    except Exception as e:  # usage errors of the (vendored) click parser, without importing it
+        if hasattr(e, "show") and hasattr(e, "exit_code"):
             e.show()
             sys.exit(e.exit_code)
-        if isinstance(e, click.exceptions.Abort):
+        if type(e).__name__ == "Abort":
             sys.exit(1)
         raise
 

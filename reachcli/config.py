@@ -20,6 +20,7 @@ from typing import Any, Union
 import yaml
 
 from reachcli.errors import ReachError
+from reachcli.model import ModelConfig
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PIPELINES_DIR = REPO_ROOT / "pipelines"
@@ -71,6 +72,58 @@ class GroundTruthConfig:
 
 
 @dataclass
+class TrainConfig:
+    """Shared by the training phases: points per step, optimiser, checkpoints (Alg. 2)."""
+
+    pde_points: int = 65000  # N_PDE collocation points per step
+    data_points: int = 10000  # N_MPC labels per step
+    lr: float = 2e-5  # Adam learning rate of pretrain and curriculum
+    loss: str = "l1"  # data loss: l1 (reference) | l2
+    time_margin: float = 0.1  # PDE times reach (1 + margin) x the window below T, as the reference
+    micro_batches: int = 1  # split each step's points into this many chunks (gradient accumulation)
+    checkpoint_every: int = 500  # steps between resumable checkpoints
+    log_every: int = 50  # steps between metrics-log lines
+
+
+@dataclass
+class PretrainConfig:
+    """Supervised fit of V_theta to the labels (Alg. 2 lines 1-4)."""
+
+    steps: int = 20000
+
+
+@dataclass
+class CurriculumConfig:
+    """Alg. 2 lines 5-16: the window [t, T] grows from [T, T] to [0, T] over ``steps``."""
+
+    steps: int = 40000  # N_c
+    time_curriculum: bool = True  # false: the full window [0, T] from the first step (ablation)
+    use_data: bool = True  # false: residual only (vanilla DeepReach)
+    refine: bool = True  # regenerate the labels every refine_every seconds of curriculum
+    refine_every: float = 0.2  # H_R in seconds (the reference: 0.24 for the drones)
+    lambda_init: float = 1.0
+    lambda_cap: float = 1e5
+    lambda_ema: float = 0.9
+    lambda_every: int = 1  # steps between lambda updates (the reference: every step)
+    importance: float = 1.0  # kappa, the MPC importance in lambda's rule
+
+
+@dataclass
+class FinetuneConfig:
+    """Alg. 2 lines 17-18 at t = 0: false-positive-weighted data loss on learned-policy rollouts (spec 4)."""
+
+    steps: int = 10000
+    lr: float = 1e-6
+    lr_decay: float = 0.9997  # ExponentialLR factor per step, as the reference
+    lambda_fp: float = 100.0
+    num_states: int = 1000  # initial states of the policy rollouts
+    batch_size: int = 100
+    dt: float = 0.005  # rollout step of the policy labels
+    keep_fraction: float = 0.6667  # share kept of the labels with t > 0 (all t = 0 labels are kept)
+    relabel_every: int = 20000  # steps between new policy labels
+
+
+@dataclass
 class Config:
     """A whole pipeline: the system and every stage's parameters."""
 
@@ -81,6 +134,11 @@ class Config:
     mpc: MPCConfig = field(default_factory=MPCConfig)
     bootstrap: BootstrapConfig = field(default_factory=BootstrapConfig)
     ground_truth: GroundTruthConfig = field(default_factory=GroundTruthConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    pretrain: PretrainConfig = field(default_factory=PretrainConfig)
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -135,6 +193,11 @@ def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
             raise ReachError(f"{source}: config key '{key}' must be an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str):  # YAML 1.1 reads 1e5 or 1.0e5 as a string
+            try:
+                value = float(value)
+            except ValueError:
+                pass
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ReachError(f"{source}: config key '{key}' must be a number, got {value!r}")
         return float(value)

@@ -5,6 +5,7 @@ The CLI is a thin layer over these functions; tests call them directly.
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import torch
 
 from reachcli import groundtruth as gt
 from reachcli import mpc
-from reachcli.artifacts import LabelSet, provenance, read_labels, write_groundtruth, write_labels
+from reachcli.artifacts import LabelSet, check_system, provenance, read_labels, write_groundtruth, write_labels
 from reachcli.bootstrap import bootstrap_labels
 from reachcli.config import Config
 from reachcli.errors import ReachError
@@ -149,3 +150,270 @@ def ground_truth(config: Config, out: str | Path) -> Path:
     elif cfg.store != "full":
         raise ReachError("config key 'ground_truth.store' must be box or full")
     return write_groundtruth(out, axes, times, values, attrs)
+
+
+# ---- training stages ----------------------------------------------------------------------------
+def partial_path(out: str | Path) -> Path:
+    """The resumable checkpoint beside a training stage's output."""
+    return Path(str(out) + ".partial")
+
+
+def metrics_path(out: str | Path) -> Path:
+    out = Path(out)
+    return out.with_name(out.stem + ".metrics.jsonl")
+
+
+def _seed_for(seed: int, *keys: int) -> int:
+    state = np.random.SeedSequence([int(seed), *map(int, keys)]).generate_state(2, dtype=np.uint32)
+    return int(state[0]) << 31 | int(state[1]) >> 1
+
+
+def _generator(device: torch.device, seed: int) -> torch.Generator:
+    g = torch.Generator(device=device)
+    g.manual_seed(seed)
+    return g
+
+
+def _restore(ck: dict, model, opt, sched, gen) -> None:
+    model.load_state_dict(ck["model"])
+    if opt is not None and ck.get("optimizer") is not None:
+        opt.load_state_dict(ck["optimizer"])
+    if sched is not None and ck.get("scheduler") is not None:
+        sched.load_state_dict(ck["scheduler"])
+    if gen is not None:
+        gen.set_state(ck["rng"])
+
+
+def _state_from(ck: dict, phase: str | None = None):
+    from reachcli.train import TrainState
+
+    return TrainState(phase=phase or ck["phase"], step=int(ck["step"]), lam=float(ck["lambda"]),
+                      refinements=int(ck.get("refinements", 0)), pending_refine=bool(ck.get("pending_refine")),
+                      labels_path=str(ck.get("labels_path", "")), history=list(ck.get("history", [])))
+
+
+def _check_ckpt_system(path, ck: dict, system: System) -> None:
+    check_system(path, {"system_name": ck.get("system_name"), "state_names": ck.get("state_names"),
+                        "horizon": ck.get("horizon")}, system)
+
+
+def _resumable(config: Config, out: Path, phase: str) -> dict | None:
+    """The partial checkpoint of an interrupted run of this stage, if there is one for this config."""
+    from reachcli.train import load_checkpoint
+
+    partial = partial_path(out)
+    if not partial.exists():
+        return None
+    ck = load_checkpoint(partial)
+    if ck.get("phase") != phase or ck.get("config_digest") != config.digest():
+        raise ReachError(f"{partial}: an interrupted {ck.get('phase')} run with another config; "
+                         "delete it to start over")
+    return ck
+
+
+def _finish(partial: Path, out: Path) -> Path:
+    partial.replace(out)
+    return out
+
+
+def refine_labels(config: Config, system: System, vf, t_switch: float, index: int, out: str | Path,
+                  parents: list) -> Path:
+    """Refinement (spec 2): MPC labels over [t_switch - H_R, T] guided by a learned V, bootstrapped."""
+    big_t = float(system.horizon)
+    horizon = min((big_t - t_switch) + config.curriculum.refine_every, big_t)
+    device = resolve_device(config.device)
+    seed = _seed_for(config.seed, 1000 + index)
+    res = mpc.generate(system, config.mpc, seed, device, value_fn=vf, t_switch=t_switch, horizon=horizon)
+    t, x, v = bootstrap_labels(system, res["traj_x"], res["traj_t0"], config.mpc.dt,
+                               config.bootstrap.keep_initial, config.bootstrap.box_margin)
+    attrs = {**provenance(config, "refine", parents), **system_attrs(system), "dt": config.mpc.dt,
+             "mpc": config.to_dict()["mpc"], "num_states": int(len(res["t"])), "refinement": int(index),
+             "t_switch": float(t_switch), "mpc_horizon": float(horizon), "seconds": float(res["seconds"]),
+             "shard": ""}
+    return write_labels(out, LabelSet(t=t, x=x, v=v, attrs=attrs))
+
+
+def policy_labels(config: Config, system: System, vf, index: int, out: str | Path, parents: list) -> Path:
+    """Finetune labels (spec 4): costs of rolling out the learned safe policy, bootstrapped and thinned."""
+    fc = config.finetune
+    device = resolve_device(config.device)
+    big_t = float(system.horizon)
+    full = int(round(big_t / fc.dt))
+    k_max = int(math.floor((1.0 + config.train.time_margin) * big_t / fc.dt + 1e-6))
+    nb = int(math.ceil(fc.num_states / fc.batch_size))
+    seed = _seed_for(config.seed, 2000 + index)
+    ts, xs, vs = [], [], []
+    start = time.perf_counter()
+    for b in range(nb):
+        g = mpc.batch_generator(seed, b, device)
+        size = min(fc.batch_size, fc.num_states - b * fc.batch_size)
+        x0 = system.sample_states(size, g, device=device)
+        k = full if b <= int(math.ceil(nb / 2)) else int(torch.randint(1, k_max + 1, (1,), generator=g, device=device))
+        steps = torch.full((size,), k, dtype=torch.long, device=device)
+        t0 = big_t - steps.to(x0.dtype) * fc.dt
+        zeros = torch.zeros(size, k, system.control_dim, device=device)
+        traj_x, _ = mpc.rollout_trajectory(system, x0, zeros, steps, fc.dt, vf.safe_control, t0,
+                                           torch.zeros_like(steps))
+        t, x, v = bootstrap_labels(system, traj_x.cpu().numpy(), t0.cpu().numpy(), fc.dt,
+                                   config.bootstrap.keep_initial, config.bootstrap.box_margin)
+        keep = np.abs(t) < fc.dt / 2
+        keep |= torch.rand(len(t), generator=g, device=device).cpu().numpy() < fc.keep_fraction
+        ts.append(t[keep])
+        xs.append(x[keep])
+        vs.append(v[keep])
+    attrs = {**provenance(config, "policy-labels", parents), **system_attrs(system), "dt": fc.dt,
+             "num_states": fc.num_states, "relabel": int(index), "seconds": time.perf_counter() - start, "shard": ""}
+    labels = LabelSet(t=np.concatenate(ts), x=np.concatenate(xs), v=np.concatenate(vs), attrs=attrs)
+    return write_labels(out, labels)
+
+
+def _labels(path, system, device):
+    from reachcli.train import Labels
+
+    return Labels(read_labels(path, system), device)
+
+
+def pretrain(config: Config, inp: str | Path, out: str | Path) -> Path:
+    """Alg. 2 lines 1-4: supervised fit of V_theta to a label set; resumes an interrupted run."""
+    from reachcli import train
+
+    system, device, out = build_system(config), resolve_device(config.device), Path(out)
+    labels = _labels(inp, system, device)
+    torch.manual_seed(config.seed)
+    model = train.build_model(system, config.model, device)
+    opt = train.make_optimizer(model, config.train.lr)
+    gen = _generator(device, _seed_for(config.seed, 1))
+    state = train.TrainState(phase="pretrain", labels_path=str(inp))
+    ck = _resumable(config, out, "pretrain")
+    if ck is not None:
+        _restore(ck, model, opt, None, gen)
+        state = _state_from(ck)
+    log = train.MetricsLog(metrics_path(out), "pretrain", state.step)
+    train.run_phase(config, system, model, opt, None, state, gen, labels, config.pretrain.steps,
+                    partial_path(out), log)
+    return _finish(partial_path(out), out)
+
+
+def curriculum(config: Config, inp: str | Path | None, init: str | Path | None, out: str | Path,
+               from_time: float | None = None, to_time: float | None = None) -> Path:
+    """Alg. 2 lines 5-16, or one segment of it (``from_time`` > ``to_time``), refining labels in process.
+
+    A segment that ends where a refinement is due leaves it to a ``refine`` job: the next segment
+    takes that job's labels as ``inp``.
+    """
+    from reachcli import train
+    from reachcli.valuefn import NetworkValueFunction
+
+    system, device, out = build_system(config), resolve_device(config.device), Path(out)
+    big_t = float(system.horizon)
+    cc = config.curriculum
+    torch.manual_seed(config.seed)
+    model = train.build_model(system, config.model, device)
+    opt = train.make_optimizer(model, config.train.lr)
+    gen = _generator(device, _seed_for(config.seed, 1))
+    state = train.TrainState(phase="curriculum", lam=cc.lambda_init)
+    parents = [str(p) for p in (inp, init) if p is not None]
+    ck = _resumable(config, out, "curriculum")
+    if ck is not None:
+        _restore(ck, model, opt, None, gen)
+        state = _state_from(ck)
+    elif init is not None:
+        ick = train.load_checkpoint(init)
+        _check_ckpt_system(init, ick, system)
+        _restore(ick, model, opt, None, gen)
+        if ick["phase"] == "curriculum":
+            state = _state_from(ick)
+            if state.step >= cc.steps:
+                raise ReachError(f"{init}: its curriculum is already complete (step {state.step} of {cc.steps})")
+        elif ick["phase"] == "pretrain":
+            state.history = [*ick.get("history", []), ["pretrain", int(ick["step"])]]
+            state.labels_path = str(ick.get("labels_path", ""))
+        else:
+            raise ReachError(f"{init}: a {ick['phase']} checkpoint cannot start a curriculum")
+        for g in opt.param_groups:
+            g["lr"] = config.train.lr
+    if from_time is not None:
+        now = train.window_start(config, "curriculum", state.step, big_t)
+        if abs(now - from_time) > big_t / cc.steps + 1e-9:
+            raise ReachError(f"--from-time {from_time}: the checkpoint's window starts at t = {now:.4f}")
+    if state.pending_refine and inp is None:
+        raise ReachError(f"{init}: a refinement is due here; give its labels with --input (reach refine)")
+    if inp is not None:
+        state.labels_path = str(inp)
+        state.pending_refine = False
+    if not state.labels_path and cc.use_data:
+        raise ReachError("curriculum: give a label set with --input")
+    labels = _labels(state.labels_path, system, device) if cc.use_data else None
+    end = cc.steps if to_time is None or to_time <= 0 else train.step_below(config, to_time, big_t)
+    if end <= state.step:
+        raise ReachError(f"--to-time {to_time}: the window is already there (step {state.step})")
+
+    def refine_hook(t_now: float, st: train.TrainState):
+        st.refinements += 1
+        path = out.with_name(f"{out.stem}.refine-{st.refinements}.h5")
+        refine_labels(config, system, NetworkValueFunction(model), t_now, st.refinements, path,
+                      [str(partial_path(out))])
+        st.labels_path = str(path)
+        return _labels(path, system, device)
+
+    log = train.MetricsLog(metrics_path(out), "curriculum", state.step)
+    train.run_phase(config, system, model, opt, None, state, gen, labels, end, partial_path(out), log,
+                    refine_hook=refine_hook)
+    del parents
+    return _finish(partial_path(out), out)
+
+
+def refine(config: Config, init: str | Path, out: str | Path, time_: float | None = None) -> Path:
+    """Standalone refinement: a checkpoint and a window start -> new labels (what curriculum does in process)."""
+    from reachcli import train
+    from reachcli.valuefn import load_value_function
+
+    system = build_system(config)
+    ck = train.load_checkpoint(init)
+    _check_ckpt_system(init, ck, system)
+    big_t = float(system.horizon)
+    t_now = time_ if time_ is not None else train.window_start(config, ck["phase"], int(ck["step"]), big_t)
+    index = int(ck.get("refinements", 0)) if ck.get("pending_refine") else int(ck.get("refinements", 0)) + 1
+    vf = load_value_function(init, device=resolve_device(config.device))
+    return refine_labels(config, system, vf, t_now, index, out, [str(init)])
+
+
+def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
+    """Alg. 2 lines 17-18: PDE + lambda x FP-weighted data loss at t = 0, on learned-policy labels."""
+    from reachcli import train
+    from reachcli.valuefn import NetworkValueFunction
+
+    system, device, out = build_system(config), resolve_device(config.device), Path(out)
+    fc = config.finetune
+    ick = train.load_checkpoint(init)
+    _check_ckpt_system(init, ick, system)
+    model = train.build_model(system, config.model, device)
+    opt = train.make_optimizer(model, fc.lr)
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, fc.lr_decay)
+    gen = _generator(device, _seed_for(config.seed, 1))
+    ck = _resumable(config, out, "finetune")
+    if ck is not None:
+        _restore(ck, model, opt, sched, gen)
+        state = _state_from(ck)
+    else:
+        _restore(ick, model, opt, None, gen)
+        for g in opt.param_groups:
+            g["lr"] = fc.lr
+            g["initial_lr"] = fc.lr
+        sched = torch.optim.lr_scheduler.ExponentialLR(opt, fc.lr_decay)
+        state = train.TrainState(phase="finetune", lam=float(ick["lambda"]),
+                                 history=[*ick.get("history", []), [ick["phase"], int(ick["step"])]])
+
+    def relabel(st: train.TrainState):
+        index = st.step // fc.relabel_every
+        path = out.with_name(f"{out.stem}.labels-{index}.h5")
+        if not path.exists():
+            policy_labels(config, system, NetworkValueFunction(model), index, path, [str(init)])
+        st.labels_path = str(path)
+        return _labels(path, system, device)
+
+    labels = relabel(state)
+    log = train.MetricsLog(metrics_path(out), "finetune", state.step)
+    train.run_phase(config, system, model, opt, sched, state, gen, labels, fc.steps, partial_path(out), log,
+                    relabel_hook=relabel)
+    return _finish(partial_path(out), out)

@@ -94,11 +94,50 @@ class GridValueFunction:
         return self.system.optimal_control(x, self.gradient(t, x))
 
 
-def load_value_function(path: str | Path, device="cpu") -> GridValueFunction:
-    """Open any value-function artifact: a ground-truth grid file (trained checkpoints: issue 3)."""
+class NetworkValueFunction:
+    """A trained V_theta: values, gradients (autograd) and the safe policy, in chunks of states."""
+
+    def __init__(self, model, chunk: int = 65536) -> None:
+        self.model = model
+        self.system = model.system
+        self.chunk = chunk
+        self.device = model.x_mid.device
+
+    def _chunks(self, fn, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        t = torch.as_tensor(t, device=self.device, dtype=torch.float32).reshape(-1)
+        x = torch.as_tensor(x, device=self.device, dtype=torch.float32)
+        if x.ndim != 2 or x.shape[1] != self.system.state_dim or t.shape[0] != x.shape[0]:
+            raise ValueError(f"needs t [B] and x [B, {self.system.state_dim}]; got {tuple(t.shape)}, {tuple(x.shape)}")
+        outs = [fn(t[i:i + self.chunk], x[i:i + self.chunk]) for i in range(0, x.shape[0], self.chunk)]
+        return torch.cat(outs) if outs else fn(t, x)
+
+    def value(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return self._chunks(lambda a, b: self.model(a, b), t, x)
+
+    def gradient(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        return self._chunks(lambda a, b: self.model.value_and_grads(a, b, create_graph=False)[2].detach(), t, x)
+
+    def safe_control(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Eq. 6: the control that optimises <grad V_theta, f(x, u)>."""
+        return self.system.optimal_control(torch.as_tensor(x, device=self.device, dtype=torch.float32),
+                                           self.gradient(t, x))
+
+
+def load_value_function(path: str | Path, device="cpu") -> GridValueFunction | NetworkValueFunction:
+    """Open any value-function artifact: a ground-truth grid file or a trained checkpoint (.pt)."""
     path = Path(path)
-    if path.suffix == ".pt":
-        raise ReachError(f"{path}: trained checkpoints are not supported yet (the training stages come next)")
+    if path.suffix == ".pt" or path.name.endswith(".pt.partial"):
+        from reachcli.train import build_model, load_checkpoint
+
+        ck = load_checkpoint(path)
+        system = get_system(ck["system"], ck.get("system_params") or {})
+        model = build_model(system, ck["model_config"], device)
+        model.load_state_dict(ck["model"])
+        model.eval()
+        vf = NetworkValueFunction(model)
+        vf.attrs = {k: v for k, v in ck.items() if k not in ("model", "optimizer", "scheduler", "rng")}
+        return vf
     attrs = read_attrs(path)
     kind = attrs.get("kind")
     if kind != "groundtruth":

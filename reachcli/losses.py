@@ -1,0 +1,56 @@
+"""Losses of Alg. 2: data (Eq. 9), HJB-VI residual (Eq. 10), false-positive-weighted data (Eq. 13).
+
+All losses are **means** over their points (the reference sums them), so a loss's scale, and
+lambda's gradient-norm rule below, do not depend on how many points a step draws.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from systems.base import System
+
+
+def data_loss(v: torch.Tensor, target: torch.Tensor, kind: str = "l1") -> torch.Tensor:
+    """Eq. 9: mean |V_theta - V_hat| (``l1``, the reference's default) or its square (``l2``)."""
+    err = v - target
+    return err.abs().mean() if kind == "l1" else (err**2).mean()
+
+
+def pde_residual(system: System, x: torch.Tensor, v: torch.Tensor, dvdt: torch.Tensor,
+                 dvdx: torch.Tensor) -> torch.Tensor:
+    """Eq. 10 in the paper's clock: min(dV/dt + H(x, grad V), l(x) - V), for avoid and reach alike."""
+    return torch.minimum(dvdt + system.hamiltonian(x, dvdx), system.boundary(x) - v)
+
+
+def pde_loss(residual: torch.Tensor) -> torch.Tensor:
+    """Mean |residual|."""
+    return residual.abs().mean()
+
+
+def false_positives(system: System, v: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Points the network calls safe (avoid: V >= 0; reach: V <= 0) that the label calls unsafe."""
+    if system.mode == "avoid":
+        return (target < 0) & (v >= 0)
+    return (target > 0) & (v <= 0)
+
+
+def finetune_loss(system: System, v: torch.Tensor, target: torch.Tensor, lambda_fp: float = 100.0,
+                  kind: str = "l1") -> torch.Tensor:
+    """Eq. 13 as the reference runs it: |V - V_hat| everywhere plus lambda_FP |V - V_hat| |V| on false positives."""
+    err = (v - target).abs() if kind == "l1" else (v - target) ** 2
+    fp = false_positives(system, v, target)
+    return (err + lambda_fp * torch.where(fp, err * v.abs(), torch.zeros_like(err))).mean()
+
+
+def grad_mean_abs(loss: torch.Tensor, params: list[torch.Tensor]) -> torch.Tensor:
+    """mean |d loss / d theta| over all parameters (one extra backward pass)."""
+    grads = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
+    flat = [g.abs().reshape(-1) for g in grads if g is not None]
+    return torch.cat(flat).mean() if flat else torch.zeros((), device=loss.device)
+
+
+def update_lambda(lam: float, g_pde: float, g_data: float, importance: float = 1.0, cap: float = 1e5,
+                  ema: float = 0.9) -> float:
+    """Alg. 2 line 10 (spec 3): lambda <- min(0.9 lambda + 0.1 kappa |grad L_PDE| / |grad L_data|, cap)."""
+    return min(ema * lam + (1 - ema) * importance * g_pde / (g_data + 1e-16), cap)

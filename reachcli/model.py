@@ -1,0 +1,93 @@
+"""The value network: a sine MLP (SIREN init) with the exact boundary condition V(x, T) = l(x).
+
+V_theta(t, x) = l(x) + (T - t) * s * NN(T - t, x_hat), the paper's clock t. The network sees the
+time-to-go in seconds (as the reference code) and the state normalised to [-1, 1] by the system's
+box, with each angle replaced by its sine and cosine. ``s`` is the output scale (the reference's
+value_var / 0.02).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from systems.base import System
+
+
+@dataclass
+class ModelConfig:
+    """Network shape and scaling (paper: 3 hidden layers of 512; 128 for the drones)."""
+
+    width: int = 128
+    hidden_layers: int = 3  # H -> H sine layers after the first in -> H layer (the reference's num_hl)
+    omega: float = 30.0  # sin(omega * (W x + b))
+    output_scale: float = 50.0  # s; the reference's value_var / 0.02
+
+
+class SineLayer(nn.Module):
+    """sin(omega * (W x + b)) with SIREN initialisation (first layer U(-1/fan_in, 1/fan_in))."""
+
+    def __init__(self, fan_in: int, fan_out: int, omega: float, first: bool) -> None:
+        super().__init__()
+        self.omega = omega
+        self.linear = nn.Linear(fan_in, fan_out)
+        bound = 1.0 / fan_in if first else math.sqrt(6.0 / fan_in) / omega
+        with torch.no_grad():
+            self.linear.weight.uniform_(-bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.sin(self.omega * self.linear(x))
+
+
+class ValueNetwork(nn.Module):
+    """V_theta(t, x) for a system, with inputs normalised from its box."""
+
+    def __init__(self, system: System, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.system = system
+        self.cfg = cfg
+        n = system.state_dim
+        sb = system.state_bounds
+        self.register_buffer("x_mid", ((sb[:, 0] + sb[:, 1]) / 2).float(), persistent=True)
+        self.register_buffer("x_half", ((sb[:, 1] - sb[:, 0]) / 2).float(), persistent=True)
+        self.angles = list(system.angle_dims)
+        self.plain = [i for i in range(n) if i not in self.angles]
+        n_in = 1 + len(self.plain) + 2 * len(self.angles)
+        layers: list[nn.Module] = [SineLayer(n_in, cfg.width, cfg.omega, first=True)]
+        layers += [SineLayer(cfg.width, cfg.width, cfg.omega, first=False) for _ in range(cfg.hidden_layers)]
+        last = nn.Linear(cfg.width, 1)
+        with torch.no_grad():
+            bound = math.sqrt(6.0 / cfg.width) / cfg.omega
+            last.weight.uniform_(-bound, bound)
+        self.net = nn.Sequential(*layers, last)
+        self.horizon = float(system.horizon)
+
+    def features(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """[time-to-go, normalised plain states, sin and cos of the angles]."""
+        parts = [(self.horizon - t).unsqueeze(-1)]
+        if self.plain:
+            parts.append((x[..., self.plain] - self.x_mid[self.plain]) / self.x_half[self.plain])
+        if self.angles:
+            a = x[..., self.angles]
+            parts += [torch.sin(a), torch.cos(a)]
+        return torch.cat(parts, -1)
+
+    def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """V_theta(t, x) = l(x) + (T - t) s NN: exactly l at t = T."""
+        out = self.net(self.features(t, x)).squeeze(-1)
+        return self.system.boundary(x) + (self.horizon - t) * self.cfg.output_scale * out
+
+    def value_and_grads(self, t: torch.Tensor, x: torch.Tensor, create_graph: bool = True):
+        """V, dV/dt and grad_x V by autograd (with ``create_graph`` for the PDE loss)."""
+        with torch.enable_grad():
+            t = t.detach().requires_grad_(True)
+            x = x.detach().requires_grad_(True)
+            v = self(t, x)
+            dt, dx = torch.autograd.grad(v.sum(), (t, x), create_graph=create_graph)
+        return v, dt, dx
+
+    def config_dict(self) -> dict:
+        return asdict(self.cfg)

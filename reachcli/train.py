@@ -1,0 +1,312 @@
+"""One training loop for the three phases of Alg. 2: pretrain, curriculum (with refinement), finetune.
+
+A phase runs steps ``state.step .. end``; each step draws PDE points uniform in X x [t, T] (the
+window's start t follows the curriculum) and labels inside the window, computes the losses, updates
+lambda by the gradient-norm rule and takes an Adam step. Everything that the next step depends on
+(weights, optimiser, lambda, RNG, window, current labels) lives in :class:`TrainState` and in the
+checkpoint, so a phase stopped anywhere and resumed gives the same weights.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from reachcli import losses
+from reachcli.artifacts import LabelSet, atomic_path
+from reachcli.config import Config
+from reachcli.errors import ReachError
+from reachcli.model import ModelConfig, ValueNetwork
+from reachcli.progress import bar
+from systems.base import System
+
+PHASES = ("pretrain", "curriculum", "finetune")
+FORMAT = 1
+
+
+@dataclass
+class TrainState:
+    """What a step needs besides the config; saved whole in every checkpoint."""
+
+    phase: str
+    step: int = 0  # steps done in this phase
+    lam: float = 1.0
+    refinements: int = 0  # refinements done (or, with pending_refine, handed to a refine job)
+    pending_refine: bool = False  # the segment stopped where a refinement is due; its labels come next
+    labels_path: str = ""  # the label set in use
+    history: list = field(default_factory=list)  # (phase, steps) of the phases before this one
+
+
+class Labels:
+    """A label set on the training device, sorted by time so a window is a suffix."""
+
+    def __init__(self, labels: LabelSet, device) -> None:
+        order = np.argsort(labels.t, kind="stable")
+        self.t = torch.as_tensor(labels.t[order], device=device)
+        self.x = torch.as_tensor(labels.x[order], device=device)
+        self.v = torch.as_tensor(labels.v[order], device=device)
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    def window_start(self, t_lo: float) -> int:
+        """Index of the first label with t >= t_lo."""
+        return int(torch.searchsorted(self.t, torch.tensor(t_lo - 1e-7, device=self.t.device, dtype=self.t.dtype)))
+
+    def sample(self, n: int, t_lo: float, g: torch.Generator):
+        """n labels drawn with replacement from those with t >= t_lo (None when there are none)."""
+        start = self.window_start(t_lo)
+        count = len(self) - start
+        if count <= 0:
+            return None
+        idx = start + torch.randint(0, count, (n,), generator=g, device=self.t.device)
+        return self.t[idx], self.x[idx], self.v[idx]
+
+
+# ---- the window and the refinement schedule (integer steps: no float drift) ----------------------
+def window_start(config: Config, phase: str, step: int, big_t: float) -> float:
+    """The window's start t after ``step`` steps of a phase: T for pretrain, the curriculum's, 0 after."""
+    if phase == "pretrain":
+        return big_t
+    if phase == "finetune" or not config.curriculum.time_curriculum:
+        return 0.0
+    n_c = config.curriculum.steps
+    return big_t * max(n_c - step, 0) / n_c
+
+
+def step_below(config: Config, t: float, big_t: float) -> int:
+    """The first curriculum step after which the window start is below t: floor(N_c (T - t) / T) + 1."""
+    n_c = config.curriculum.steps
+    return min(int(math.floor(n_c * (big_t - t) / big_t + 1e-9)) + 1, n_c)
+
+
+def refine_steps(config: Config, big_t: float) -> list[int]:
+    """Steps after which the labels are refined: the window passes T - H_R, T - 2 H_R, ... (> 0)."""
+    cc = config.curriculum
+    if not (cc.refine and cc.use_data and cc.time_curriculum) or cc.refine_every <= 0:
+        return []
+    out, k = [], 1
+    while big_t - k * cc.refine_every > 1e-9:
+        out.append(step_below(config, big_t - k * cc.refine_every, big_t))
+        k += 1
+    return sorted(set(out))
+
+
+# ---- checkpoints ------------------------------------------------------------------------------
+def save_checkpoint(path: str | Path, model: ValueNetwork, opt: torch.optim.Optimizer, sched, state: TrainState,
+                    gen: torch.Generator, config: Config, system: System) -> Path:
+    """Plain data only (loadable with ``weights_only=True``), written atomically."""
+    payload = {
+        "format": FORMAT,
+        "kind": "checkpoint",
+        "model": model.state_dict(),
+        "model_config": model.config_dict(),
+        "optimizer": opt.state_dict(),
+        "scheduler": sched.state_dict() if sched is not None else None,
+        "phase": state.phase,
+        "step": state.step,
+        "lambda": state.lam,
+        "refinements": state.refinements,
+        "pending_refine": state.pending_refine,
+        "labels_path": state.labels_path,
+        "history": state.history,
+        "rng": gen.get_state(),
+        "rng_device": str(gen.device),
+        "system": config.system,
+        "system_name": system.name,
+        "system_params": system.params(),
+        "state_names": list(system.state_names),
+        "horizon": float(system.horizon),
+        "mode": system.mode,
+        "normalization": {"mid": model.x_mid.cpu(), "half": model.x_half.cpu()},
+        "config": config.to_dict(),
+        "config_digest": config.digest(),
+        "seed": config.seed,
+    }
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    return Path(path)
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ReachError(f"{path}: no such checkpoint")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - truncated, foreign or unsafe pickle
+        why = str(e).splitlines()[0][:120] if str(e) else ""
+        raise ReachError(f"{path}: not a readable checkpoint ({type(e).__name__}: {why})") from e
+    if not isinstance(ck, dict) or ck.get("kind") != "checkpoint":
+        raise ReachError(f"{path}: not a reach checkpoint")
+    return ck
+
+
+def build_model(system: System, model_cfg: ModelConfig | dict, device) -> ValueNetwork:
+    cfg = model_cfg if isinstance(model_cfg, ModelConfig) else ModelConfig(**model_cfg)
+    return ValueNetwork(system, cfg).to(device)
+
+
+# ---- one phase --------------------------------------------------------------------------------
+def sample_pde(system: System, n: int, t_lo: float, margin: float, g: torch.Generator, device):
+    """Collocation points: x uniform in the box, t uniform in [T - (1 + margin)(T - t_lo), T]."""
+    big_t = float(system.horizon)
+    x = system.sample_states(n, g, device=device)
+    width = (1.0 + margin) * (big_t - t_lo)
+    t = big_t - torch.rand(n, generator=g, device=device) * width
+    return t, x
+
+
+def make_optimizer(model: ValueNetwork, lr: float) -> torch.optim.Optimizer:
+    return torch.optim.Adam(model.parameters(), lr=lr)
+
+
+@dataclass
+class StepResult:
+    loss: float
+    pde: float
+    data: float
+    lam: float
+    fp: float = 0.0
+
+
+def train_step(model: ValueNetwork, opt: torch.optim.Optimizer, config: Config, state: TrainState,
+               labels: Labels | None, t_lo: float, g: torch.Generator) -> StepResult:
+    """One step of Alg. 2 (pretrain: data only; curriculum/finetune: PDE + lambda data, lambda updated)."""
+    system = model.system
+    tc = config.train
+    device = model.x_mid.device
+    params = [p for p in model.parameters() if p.requires_grad]
+    phase = state.phase
+    use_pde = phase != "pretrain"
+    use_data = labels is not None and (phase != "curriculum" or config.curriculum.use_data)
+    k = max(1, tc.micro_batches)
+    batch = labels.sample(tc.data_points, -math.inf if phase == "pretrain" else t_lo, g) if use_data else None
+    if batch is None and not use_pde:
+        raise ReachError("pretrain: the label set is empty")
+    pde_pts = sample_pde(system, tc.pde_points, t_lo, tc.time_margin, g, device) if use_pde else None
+    g_pde = [torch.zeros_like(p) for p in params]
+    g_data = [torch.zeros_like(p) for p in params]
+    totals = {"pde": 0.0, "data": 0.0, "fp": 0.0}
+    for c in range(k):
+        if pde_pts is not None:
+            t_p, x_p = (a.chunk(k)[c] for a in pde_pts)
+            v, dvdt, dvdx = model.value_and_grads(t_p, x_p)
+            lp = losses.pde_loss(losses.pde_residual(system, x_p, v, dvdt, dvdx)) / k
+            for acc, gr in zip(g_pde, torch.autograd.grad(lp, params, allow_unused=True), strict=True):
+                if gr is not None:
+                    acc.add_(gr)
+            totals["pde"] += float(lp.detach())
+        if batch is not None:
+            t_d, x_d, y_d = (a.chunk(k)[c] for a in batch)
+            v_d = model(t_d, x_d)
+            if phase == "finetune":
+                ld = losses.finetune_loss(system, v_d, y_d, config.finetune.lambda_fp, tc.loss) / k
+                totals["fp"] += float(losses.false_positives(system, v_d, y_d).float().mean()) / k
+            else:
+                ld = losses.data_loss(v_d, y_d, tc.loss) / k
+            for acc, gr in zip(g_data, torch.autograd.grad(ld, params, allow_unused=True), strict=True):
+                if gr is not None:
+                    acc.add_(gr)
+            totals["data"] += float(ld.detach())
+    lambda_due = state.step % max(1, config.curriculum.lambda_every) == 0
+    if use_pde and batch is not None and lambda_due and totals["data"] > 1e-8:
+        mean_pde = float(torch.cat([a.abs().reshape(-1) for a in g_pde]).mean())
+        mean_data = float(torch.cat([a.abs().reshape(-1) for a in g_data]).mean())
+        cc = config.curriculum
+        state.lam = losses.update_lambda(state.lam, mean_pde, mean_data, cc.importance, cc.lambda_cap, cc.lambda_ema)
+    lam = state.lam if (use_pde and batch is not None) else 1.0
+    for p, a, b in zip(params, g_pde, g_data, strict=True):
+        p.grad = a + lam * b if use_pde else b
+    opt.step()
+    opt.zero_grad(set_to_none=True)
+    loss = totals["pde"] + lam * totals["data"]
+    return StepResult(loss=loss, pde=totals["pde"], data=totals["data"], lam=state.lam, fp=totals["fp"])
+
+
+class MetricsLog:
+    """JSON lines beside a checkpoint; on resume, lines past the resumed step are dropped."""
+
+    def __init__(self, path: Path, phase: str, resume_step: int) -> None:
+        self.path = path
+        kept = []
+        if path.exists():
+            for line in path.read_text().splitlines():
+                try:
+                    rec = json.loads(line)
+                except ValueError:
+                    continue
+                if rec.get("phase") != phase or rec.get("step", 0) <= resume_step:
+                    kept.append(line)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("".join(ln + "\n" for ln in kept))
+
+    def write(self, **rec) -> None:
+        with self.path.open("a") as f:
+            f.write(json.dumps(rec) + "\n")
+
+
+def run_phase(
+    config: Config,
+    system: System,
+    model: ValueNetwork,
+    opt: torch.optim.Optimizer,
+    sched,
+    state: TrainState,
+    gen: torch.Generator,
+    labels: Labels | None,
+    end_step: int,
+    partial: Path,
+    metrics: MetricsLog,
+    refine_hook: Callable[[float, TrainState], Labels] | None = None,
+    relabel_hook: Callable[[TrainState], Labels] | None = None,
+) -> tuple[TrainState, Labels | None]:
+    """Steps ``state.step .. end_step`` of one phase, with checkpoints, metrics, refinement and NaN guards.
+
+    At a refinement step the hook makes new labels; at ``end_step`` itself it is not called: the
+    segment stops with ``pending_refine`` set, for a separate ``refine`` job (cluster pipelines).
+    """
+    tc = config.train
+    big_t = float(system.horizon)
+    due = set(refine_steps(config, big_t)) if state.phase == "curriculum" else set()
+    start = time.perf_counter()
+    first = state.step
+    with bar(state.phase, end_step) as pb:
+        while state.step < end_step:
+            t_lo = window_start(config, state.phase, state.step, big_t)
+            res = train_step(model, opt, config, state, labels, t_lo, gen)
+            if not all(math.isfinite(v) for v in (res.loss, res.pde, res.data, res.lam)):
+                raise ReachError(f"{state.phase}: the loss became non-finite at step {state.step + 1} "
+                                 f"(loss {res.loss}, lambda {res.lam}); the last good checkpoint is {partial}")
+            if sched is not None:
+                sched.step()
+            state.step += 1
+            t_now = window_start(config, state.phase, state.step, big_t)
+            refined = state.step in due
+            if refined:
+                if state.step < end_step:
+                    if refine_hook is not None:
+                        labels = refine_hook(t_now, state)
+                else:
+                    state.pending_refine = True
+                    state.refinements += 1
+            if relabel_hook is not None and state.step % config.finetune.relabel_every == 0 and state.step < end_step:
+                labels = relabel_hook(state)
+            done = state.step - first
+            rate = done / max(time.perf_counter() - start, 1e-9)
+            if state.step % tc.log_every == 0 or state.step == end_step or refined:
+                metrics.write(phase=state.phase, step=state.step, loss=res.loss, pde=res.pde, data=res.data,
+                              lam=res.lam, fp=res.fp, window=t_now, lr=opt.param_groups[0]["lr"],
+                              steps_per_s=rate, refinements=state.refinements)
+                pb.update(state.step, loss=f"{res.loss:.4g}", pde=f"{res.pde:.3g}", data=f"{res.data:.3g}",
+                          lam=f"{res.lam:.3g}", t=f"{t_now:.3f}", steps_s=f"{rate:.1f}")
+            if state.step % tc.checkpoint_every == 0 or refined or state.step == end_step:
+                save_checkpoint(partial, model, opt, sched, state, gen, config, system)
+    return state, labels
