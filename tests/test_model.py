@@ -1,0 +1,72 @@
+"""The value network: exact boundary condition, input normalisation, gradients against finite differences."""
+
+import torch
+from toy_systems import Pendulum
+
+from reachcli.model import ModelConfig, ValueNetwork
+from reachcli.valuefn import NetworkValueFunction
+from systems import Drone2D
+
+
+def net(system, width=32, layers=2):
+    torch.manual_seed(0)
+    return ValueNetwork(system, ModelConfig(width=width, hidden_layers=layers, output_scale=2.0)).double()
+
+
+def test_boundary_condition_is_exact():
+    s = Drone2D()
+    m = net(s)
+    x = s.sample_states(100, torch.Generator().manual_seed(0), dtype=torch.float64)
+    t = torch.full((100,), s.horizon, dtype=torch.float64)
+    torch.testing.assert_close(m(t, x), s.boundary(x), atol=0, rtol=0)
+    assert float((m(t * 0, x) - s.boundary(x)).detach().abs().max()) > 1e-4  # and it learns something elsewhere
+
+
+def test_features_normalise_and_encode_angles():
+    s = Drone2D()
+    m = net(s)
+    x = s.state_bounds.T.double()  # the box's two corners
+    f = m.features(torch.tensor([0.0, 1.2], dtype=torch.float64), x)
+    torch.testing.assert_close(f, torch.tensor([[1.2, -1, -1, -1], [0.0, 1, 1, 1]], dtype=torch.float64))
+    p = net(Pendulum())
+    fp = p.features(torch.zeros(1, dtype=torch.float64), torch.tensor([[0.5, 2.0]], dtype=torch.float64))
+    torch.testing.assert_close(fp[0, 1:], torch.tensor([0.5, 0.479425538604203, 0.8775825618903728],
+                                                       dtype=torch.float64))
+
+
+def test_siren_initialisation_bounds():
+    m = ValueNetwork(Drone2D(), ModelConfig(width=64, hidden_layers=3))
+    first, second = m.net[0].linear.weight, m.net[1].linear.weight
+    assert float(first.abs().max()) <= 1 / 4 and float(first.abs().max()) > 0.2  # U(-1/fan_in, 1/fan_in), fan_in 4
+    bound = (6 / 64) ** 0.5 / 30
+    assert float(second.abs().max()) <= bound and float(second.abs().max()) > 0.9 * bound
+    assert len(m.net) == 5  # first layer, 3 hidden sine layers, the linear output
+
+
+def test_gradients_match_finite_differences():
+    s = Drone2D()
+    m = net(s)
+    g = torch.Generator().manual_seed(1)
+    x = s.sample_states(20, g, dtype=torch.float64)
+    x[:, 0] = x[:, 0].clamp(-0.4, 1.4)  # stay off l's kink at z = 1.5
+    t = torch.rand(20, generator=g, dtype=torch.float64) * s.horizon
+    v, dvdt, dvdx = m.value_and_grads(t, x, create_graph=False)
+    h = 1e-6
+    torch.testing.assert_close(dvdt, (m(t + h, x) - m(t - h, x)) / (2 * h), atol=1e-5, rtol=1e-5)
+    for i in range(3):
+        e = torch.zeros(3, dtype=torch.float64)
+        e[i] = h
+        torch.testing.assert_close(dvdx[:, i], (m(t, x + e) - m(t, x - e)) / (2 * h), atol=1e-5, rtol=1e-5)
+
+
+def test_network_value_function_interface():
+    s = Drone2D()
+    m = ValueNetwork(s, ModelConfig(width=16, hidden_layers=1))
+    vf = NetworkValueFunction(m, chunk=7)
+    x = s.sample_states(30, torch.Generator().manual_seed(2))
+    t = torch.rand(30)
+    assert vf.value(t, x).shape == (30,)
+    assert vf.gradient(t, x).shape == (30, 3)
+    u = vf.safe_control(t, x)
+    assert u.shape == (30, 1) and bool((u.abs() == 1).all())
+    torch.testing.assert_close(vf.value(t, x), m(t, x).detach())

@@ -1,0 +1,152 @@
+"""Training: the window and refinement schedule, resume after a real kill, segments = one run, NaN guard."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from conftest import PIPELINE, ROOT
+
+from reachcli import stages, train
+from reachcli.config import load_config
+from reachcli.errors import ReachError
+
+
+def smoke(*sets):
+    return load_config(PIPELINE, "smoke", list(sets))
+
+
+@pytest.fixture(scope="module")
+def labels(tmp_path_factory):
+    d = tmp_path_factory.mktemp("labels")
+    cfg = smoke()
+    stages.gen_mpc(cfg, d / "mpc.h5")
+    return stages.bootstrap(cfg, d / "mpc.h5", d / "boot.h5")
+
+
+def weights(path):
+    return torch.load(path, weights_only=True)["model"]
+
+
+def assert_same_weights(a, b):
+    wa, wb = weights(a), weights(b)
+    assert wa.keys() == wb.keys()
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+
+
+def test_window_and_refinement_schedule():
+    cfg = smoke("curriculum.steps=100", "curriculum.refine_every=0.24")
+    assert train.window_start(cfg, "pretrain", 5, 1.2) == 1.2
+    assert train.window_start(cfg, "curriculum", 0, 1.2) == 1.2
+    assert train.window_start(cfg, "curriculum", 50, 1.2) == pytest.approx(0.6)
+    assert train.window_start(cfg, "curriculum", 100, 1.2) == 0.0
+    # after step n the window starts at T (N_c - n) / N_c; a refinement is due when it first drops below
+    # T - k H_R (k = 1..4; none at 0): integer steps, so no float drift delays a trigger
+    steps = train.refine_steps(cfg, 1.2)
+    assert steps == [21, 41, 61, 81]
+    for n, k in zip(steps, range(1, 5), strict=True):
+        assert train.window_start(cfg, "curriculum", n, 1.2) < 1.2 - k * 0.24 <= train.window_start(
+            cfg, "curriculum", n - 1, 1.2)
+    assert train.refine_steps(smoke("curriculum.refine=false"), 1.2) == []
+    assert train.window_start(smoke("curriculum.time_curriculum=false"), "curriculum", 0, 1.2) == 0.0
+
+
+def test_pretraining_fits_the_labels(tmp_path, labels):
+    cfg = smoke("pretrain.steps=150", "model.width=64", "train.lr=1e-3")
+    out = stages.pretrain(cfg, labels, tmp_path / "p.pt")
+    data = [json.loads(x)["data"] for x in (tmp_path / "p.metrics.jsonl").read_text().splitlines()]
+    assert data[-1] < 0.5 * data[0]
+    ck = torch.load(out, weights_only=True)
+    assert ck["phase"] == "pretrain" and ck["step"] == 150 and not (tmp_path / "p.pt.partial").exists()
+
+
+def test_resume_after_a_real_kill(tmp_path, labels):
+    sets = ["--set", "pretrain.steps=300", "--set", "train.checkpoint_every=25"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "REACH_NO_PROGRESS": "1"}
+    cmd = [sys.executable, "-m", "reachcli.cli", "pretrain", "--config", str(PIPELINE), "--profile", "smoke",
+           "--input", str(labels), *sets]
+    whole = tmp_path / "whole.pt"
+    subprocess.run([*cmd, "--out", str(whole)], check=True, env=env, cwd=ROOT, capture_output=True, timeout=300)
+    killed = tmp_path / "killed.pt"
+    proc = subprocess.Popen([*cmd, "--out", str(killed)], env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    partial = tmp_path / "killed.pt.partial"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (partial.exists() and torch.load(partial, weights_only=True)["step"] >= 50):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not killed.exists(), "the run finished before it was killed"
+    step = torch.load(partial, weights_only=True)["step"]
+    assert 50 <= step < 300
+    r = subprocess.run([*cmd, "--out", str(killed)], env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert_same_weights(whole, killed)
+    # the metrics log holds each step once
+    steps = [json.loads(x)["step"] for x in (tmp_path / "killed.metrics.jsonl").read_text().splitlines()]
+    assert steps == sorted(set(steps)) and steps[-1] == 300
+
+
+def test_segments_and_refine_jobs_equal_one_run(tmp_path, labels):
+    torch.set_num_threads(1)
+    cfg = smoke()
+    pre = stages.pretrain(cfg, labels, tmp_path / "pre.pt")
+    one = stages.curriculum(cfg, None, pre, tmp_path / "one.pt")
+    assert torch.load(one, weights_only=True)["refinements"] == 4
+    # a cluster pipeline: curriculum to each refinement, a refine job, the next segment on its labels
+    big_t = 1.2
+    bounds = [big_t - k * cfg.curriculum.refine_every for k in range(1, 5)]
+    prev, inp = pre, None
+    for i, b in enumerate(bounds):
+        seg = stages.curriculum(cfg, inp, prev, tmp_path / f"seg{i}.pt", to_time=b)
+        ck = torch.load(seg, weights_only=True)
+        assert ck["pending_refine"] and ck["refinements"] == i + 1
+        inp = stages.refine(cfg, seg, tmp_path / f"refine{i}.h5")
+        prev = seg
+    last = stages.curriculum(cfg, inp, prev, tmp_path / "last.pt")
+    assert_same_weights(one, last)
+    # a segment that needs a refine job's labels says so
+    with pytest.raises(ReachError, match="a refinement is due here"):
+        stages.curriculum(cfg, None, tmp_path / "seg0.pt", tmp_path / "x.pt")
+
+
+def test_nan_stops_the_stage_and_keeps_the_last_good_checkpoint(tmp_path, labels, monkeypatch):
+    cfg = smoke("pretrain.steps=30", "train.checkpoint_every=10")
+    real = train.losses.data_loss
+    calls = {"n": 0}
+
+    def flaky(v, y, kind="l1"):
+        calls["n"] += 1
+        out = real(v, y, kind)
+        return out * math.nan if calls["n"] > 15 else out
+
+    monkeypatch.setattr(train.losses, "data_loss", flaky)
+    with pytest.raises(ReachError, match="non-finite at step 16.*last good checkpoint"):
+        stages.pretrain(cfg, labels, tmp_path / "p.pt")
+    ck = torch.load(tmp_path / "p.pt.partial", weights_only=True)
+    assert ck["step"] == 10 and all(torch.isfinite(w).all() for w in ck["model"].values())
+    assert not (tmp_path / "p.pt").exists()
+
+
+def test_finetune_and_checkpoint_as_value_function(tmp_path, labels):
+    from reachcli.valuefn import load_value_function
+
+    cfg = smoke()
+    pre = stages.pretrain(cfg, labels, tmp_path / "pre.pt")
+    cur = stages.curriculum(cfg, None, pre, tmp_path / "cur.pt")
+    fin = stages.finetune(cfg, cur, tmp_path / "fin.pt")
+    ck = torch.load(fin, weights_only=True)
+    assert ck["phase"] == "finetune" and ck["step"] == 20
+    assert ck["optimizer"]["param_groups"][0]["lr"] < cfg.finetune.lr  # the decay ran
+    vf = load_value_function(fin)
+    x = torch.tensor([[1.5, 0.0, 12.0], [0.2, -3.0, 1.0]])
+    assert vf.value(torch.full((2,), 1.2), x).tolist() == pytest.approx([1.5, 0.2], abs=1e-6)
+    assert vf.safe_control(torch.zeros(2), x).shape == (2, 1)
+    with pytest.raises(ReachError, match="cannot start a curriculum"):
+        stages.curriculum(cfg, labels, fin, tmp_path / "bad.pt")
