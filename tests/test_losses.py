@@ -24,11 +24,11 @@ def test_residual_vanishes_on_the_exact_solution():
     v = analytic_di(t, x)
     dvdt, dvdx = torch.autograd.grad(v.sum(), (t, x))
     r = losses.pde_residual(s, x, v, dvdt, dvdx)
-    assert float(r.abs().max()) < 1e-9
+    assert float(r.detach().abs().max()) < 1e-9
     # and it does not vanish on a wrong one (V = l everywhere violates the PDE where x2 < 0)
     grad_l = torch.tensor([1.0, 0.0], dtype=torch.float64).expand(2000, 2)
     wrong = losses.pde_residual(s, x, s.boundary(x), torch.zeros_like(t), grad_l)
-    assert float(wrong.abs().mean()) > 0.1
+    assert float(wrong.detach().abs().mean()) > 0.1
 
 
 def test_lambda_rule_on_hand_made_losses():
