@@ -32,8 +32,8 @@ test: $(STAMP)
 # whatever PROFILE says. The venv is an order-only prerequisite: reinstalling redoes no stage.
 D2 := artifacts/drone2d/$(PROFILE)
 
-drone2d: $(D2)/boot.h5 $(D2)/groundtruth.h5
-	@$(REACH) info $(D2)/boot.h5 | grep -E "num_labels|num_states|seconds"
+drone2d: $(D2)/finetune.pt $(D2)/groundtruth.h5
+	@$(REACH) info $(D2)/finetune.pt | grep -E "^  (phase|step|lambda|history) "
 	@$(REACH) info $(D2)/groundtruth.h5 | grep -E "solver"
 
 artifacts/drone2d/%/mpc.h5: pipelines/drone2d.yaml | $(STAMP)
@@ -41,6 +41,16 @@ artifacts/drone2d/%/mpc.h5: pipelines/drone2d.yaml | $(STAMP)
 
 artifacts/drone2d/%/boot.h5: artifacts/drone2d/%/mpc.h5 pipelines/drone2d.yaml | $(STAMP)
 	$(REACH) bootstrap --config pipelines/drone2d.yaml --profile $* --device $(DEVICE) --input $< --out $@
+
+artifacts/drone2d/%/pretrain.pt: artifacts/drone2d/%/boot.h5 pipelines/drone2d.yaml | $(STAMP)
+	$(REACH) pretrain --config pipelines/drone2d.yaml --profile $* --device $(DEVICE) --input $< --out $@
+
+artifacts/drone2d/%/curriculum.pt: artifacts/drone2d/%/pretrain.pt artifacts/drone2d/%/boot.h5 | $(STAMP)
+	$(REACH) curriculum --config pipelines/drone2d.yaml --profile $* --device $(DEVICE) --checkpoint $< \
+	  --input artifacts/drone2d/$*/boot.h5 --out $@
+
+artifacts/drone2d/%/finetune.pt: artifacts/drone2d/%/curriculum.pt | $(STAMP)
+	$(REACH) finetune --config pipelines/drone2d.yaml --profile $* --device $(DEVICE) --checkpoint $< --out $@
 
 artifacts/drone2d/%/groundtruth.h5: pipelines/drone2d.yaml | $(STAMP)
 	$(REACH) ground-truth --config $< --profile $* --device $(DEVICE) --out $@

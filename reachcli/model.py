@@ -81,7 +81,56 @@ class ValueNetwork(nn.Module):
         return self.system.boundary(x) + (self.horizon - t) * self.cfg.output_scale * out
 
     def value_and_grads(self, t: torch.Tensor, x: torch.Tensor, create_graph: bool = True):
-        """V, dV/dt and grad_x V by autograd (with ``create_graph`` for the PDE loss)."""
+        """V, dV/dt and grad_x V, the network's input gradient written out as ordinary tensor operations.
+
+        The reverse pass through the sine layers (times omega cos of each pre-activation, then the
+        layer's weight) is part of the graph, so the PDE loss's parameter gradient is one ordinary
+        backward pass instead of autograd's double backward: about twice as fast on a CPU.
+        ``create_graph=False`` detaches the results (policies, verification).
+        """
+        with torch.set_grad_enabled(create_graph or torch.is_grad_enabled()):
+            f = self.features(t, x)
+            h = f
+            cos_terms = []
+            layers = list(self.net)
+            for layer in layers[:-1]:
+                z = layer.omega * layer.linear(h)
+                cos_terms.append(layer.omega * torch.cos(z))
+                h = torch.sin(z)
+            out = layers[-1](h).squeeze(-1)
+            g = layers[-1].weight  # [1, H] -> d out / d h_L
+            for layer, c in zip(reversed(layers[:-1]), reversed(cos_terms), strict=True):
+                g = (g * c) @ layer.linear.weight  # [B, fan_in]
+            g = g.expand(f.shape[0], -1) if g.shape[0] == 1 else g
+        scale = self.cfg.output_scale
+        tau = self.horizon - t
+        lx, grad_l = self._boundary_and_grad(x)
+        v = lx + tau * scale * out
+        dvdt = -scale * out - tau * scale * g[:, 0]
+        dfx = torch.zeros_like(x)
+        col = 1
+        if self.plain:
+            dfx[:, self.plain] = g[:, col:col + len(self.plain)] / self.x_half[self.plain]
+            col += len(self.plain)
+        if self.angles:
+            a = x[:, self.angles]
+            k = len(self.angles)
+            dfx[:, self.angles] = g[:, col:col + k] * torch.cos(a) - g[:, col + k:col + 2 * k] * torch.sin(a)
+        dvdx = grad_l + (tau * scale).unsqueeze(-1) * dfx
+        if not create_graph:
+            v, dvdt, dvdx = v.detach(), dvdt.detach(), dvdx.detach()
+        return v, dvdt, dvdx
+
+    def _boundary_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """l(x) and its gradient (autograd through the system's l; constant in theta)."""
+        with torch.enable_grad():
+            xg = x.detach().requires_grad_(True)
+            lx = self.system.boundary(xg)
+            (grad,) = torch.autograd.grad(lx.sum(), xg)
+        return lx.detach(), grad
+
+    def value_and_grads_autograd(self, t: torch.Tensor, x: torch.Tensor, create_graph: bool = True):
+        """The same by autograd's double backward (the reference's way; kept to check the fast path)."""
         with torch.enable_grad():
             t = t.detach().requires_grad_(True)
             x = x.detach().requires_grad_(True)

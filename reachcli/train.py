@@ -302,9 +302,12 @@ def run_phase(
             done = state.step - first
             rate = done / max(time.perf_counter() - start, 1e-9)
             if state.step % tc.log_every == 0 or state.step == end_step or refined:
+                extra = {}
+                if model.x_mid.device.type == "cuda":
+                    extra["gpu_mib"] = torch.cuda.max_memory_allocated(model.x_mid.device) / 2**20
                 metrics.write(phase=state.phase, step=state.step, loss=res.loss, pde=res.pde, data=res.data,
                               lam=res.lam, fp=res.fp, window=t_now, lr=opt.param_groups[0]["lr"],
-                              steps_per_s=rate, refinements=state.refinements)
+                              steps_per_s=rate, refinements=state.refinements, **extra)
                 pb.update(state.step, loss=f"{res.loss:.4g}", pde=f"{res.pde:.3g}", data=f"{res.data:.3g}",
                           lam=f"{res.lam:.3g}", t=f"{t_now:.3f}", steps_s=f"{rate:.1f}")
             if state.step % tc.checkpoint_every == 0 or refined or state.step == end_step:

@@ -70,3 +70,21 @@ def test_network_value_function_interface():
     u = vf.safe_control(t, x)
     assert u.shape == (30, 1) and bool((u.abs() == 1).all())
     torch.testing.assert_close(vf.value(t, x), m(t, x).detach())
+
+
+def test_written_out_gradients_equal_autograd():
+    for s in (Drone2D(), Pendulum()):
+        m = net(s, width=24, layers=3)
+        g = torch.Generator().manual_seed(3)
+        x = s.sample_states(50, g, dtype=torch.float64)
+        t = torch.rand(50, generator=g, dtype=torch.float64)
+        fast = m.value_and_grads(t, x)
+        slow = m.value_and_grads_autograd(t, x)
+        for a, b in zip(fast, slow, strict=True):
+            torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-9)
+        # and their parameter gradients through a PDE-like loss agree too
+        p = list(m.parameters())
+        ga = torch.autograd.grad((fast[1] ** 2).sum() + (fast[2] ** 2).sum(), p)
+        gb = torch.autograd.grad((slow[1] ** 2).sum() + (slow[2] ** 2).sum(), p)
+        for a, b in zip(ga, gb, strict=True):
+            torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-7)
