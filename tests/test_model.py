@@ -36,7 +36,7 @@ def test_features_normalise_and_encode_angles():
 
 def test_siren_initialisation_bounds():
     m = ValueNetwork(Drone2D(), ModelConfig(width=64, hidden_layers=3))
-    first, second = m.net[0].linear.weight, m.net[1].linear.weight
+    first, second = m.net[0].linear.weight.detach(), m.net[1].linear.weight.detach()
     assert float(first.abs().max()) <= 1 / 4 and float(first.abs().max()) > 0.2  # U(-1/fan_in, 1/fan_in), fan_in 4
     bound = (6 / 64) ** 0.5 / 30
     assert float(second.abs().max()) <= bound and float(second.abs().max()) > 0.9 * bound
