@@ -62,7 +62,7 @@ class GroundTruthConfig:
     grid: list[int] = field(default_factory=lambda: [101, 101, 13])  # points per state dimension
     domain: list[list[float]] | None = None  # per-dimension [low, high]; None = the box of interest
     scheme: str = "weno5"  # weno5 | eno2 | upwind1
-    dissipation: str = "global"  # global | local Lax-Friedrichs
+    dissipation: str = "global"  # global: max over the grid | local: per point (hj_reachability's "global")
     integrator: str = "tvd_rk3"  # tvd_rk3 | euler
     cfl: float = 0.75
     save_every: float = 0.1  # seconds between stored value slices
