@@ -83,6 +83,22 @@ finetune:
   keep_fraction: 0.6667
   relabel_every: 20000
 
+verify:
+  method: scenario
+  epsilon: 1.0e-3
+  beta: 1.0e-16
+  rounds: 5               # M
+  dt: 0.0025              # the reference's rollout step
+  recheck: true
+  volume_samples: 1000000
+  candidate_batch: 100000
+  max_candidates: 10000000
+  conformal_samples: 300000
+  conformal_levels: 100
+  chunk: 100000
+  slices:
+    K=12: {K: 12.0}
+
 profiles:
   paper:
     ground_truth:
@@ -101,6 +117,8 @@ profiles:
       steps: 5400
     finetune:
       steps: 1350
+    verify:
+      dt: 0.005
   smoke:
     mpc:
       num_states: 40
@@ -124,6 +142,16 @@ profiles:
       num_states: 40
       batch_size: 20
       dt: 0.01
+    verify:
+      epsilon: 0.05
+      beta: 1.0e-3
+      dt: 0.02
+      rounds: 3
+      volume_samples: 20000
+      candidate_batch: 5000
+      max_candidates: 200000
+      conformal_samples: 2000
+      conformal_levels: 20
     ground_truth:
       grid: [48, 35, 3]
       compile: false

@@ -106,24 +106,111 @@ def ground_truth_cmd(
     _done(path, f"grid {'x'.join(map(str, s['grid_shape']))}, {s['steps']} steps in {s['seconds']:.1f} s")
 
 
-def _later(stage: str, issue: str):
-    def command(
-        system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
-        seed: SeedOpt = None, device: DeviceOpt = None, out: OutOpt = None, input: InputOpt = None,
-    ) -> None:
-        raise ReachError(f"reach {stage}: not implemented yet ({issue}); nothing was written")
-
-    return command
-
-
-_LATER = {
-    "verify": ("Scenario / conformal correction delta, verified safe set and recovered volume.",
-               "the verification issue"),
-}
-for _name, (_help, _issue) in _LATER.items():
-    app.command(_name, help=f"{_help} [Not implemented yet: {_issue}.]")(_later(_name, _issue))
-
 CheckpointOpt = Annotated[Path | None, typer.Option("--checkpoint", help="Checkpoint to start from.")]
+
+
+@app.command("verify")
+def verify_cmd(
+    system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
+    seed: SeedOpt = None, device: DeviceOpt = None, out: OutOpt = None, checkpoint: CheckpointOpt = None,
+    method: Annotated[str | None, typer.Option("--method", help="scenario (the paper's) or conformal.")] = None,
+    ground_truth: Annotated[Path | None, typer.Option("--ground-truth", help="Ground truth for MSE / FP / FN.")] = None,
+) -> None:
+    """Scenario / conformal correction delta, verified safe set, recovered volume (and metrics vs a truth)."""
+    cfg = _config(system, config, profile, set_, seed, device)
+    model = checkpoint if checkpoint is not None else _default(config, cfg, profile, "finetune.pt", None)
+    path = _default(config, cfg, profile, "verify.json", out)
+    r = stages.verify(cfg, model, path, method, ground_truth, log=lambda m: typer.echo(m, err=True))
+    typer.echo(format_report(r))
+    _done(path, f"delta {r['delta']}, recovered volume {100 * r['recovered_volume']:.2f}%")
+
+
+@app.command("plot")
+def plot_cmd(
+    system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
+    seed: SeedOpt = None, device: DeviceOpt = None, checkpoint: CheckpointOpt = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Folder for the PNGs (default .../plots).")] = None,
+    verify_json: Annotated[Path | None, typer.Option("--verify", help="verify.json: draw its delta.")] = None,
+    ground_truth: Annotated[Path | None, typer.Option("--ground-truth", help="Draw the true boundary.")] = None,
+    labels: Annotated[Path | None, typer.Option("--labels", help="Label set: its points near the slice.")] = None,
+    x: Annotated[str | None, typer.Option("--x", help="State on the horizontal axis.")] = None,
+    y: Annotated[str | None, typer.Option("--y", help="State on the vertical axis.")] = None,
+    fix: Annotated[list[str] | None, typer.Option("--fix", help="Fixed state: --fix K=12 (repeatable).")] = None,
+    time_: Annotated[float, typer.Option("--time", help="Time of the slice (paper clock).")] = 0.0,
+) -> None:
+    """The paper's Fig. 3 style: a value slice with learned, verified and true contours; training curves."""
+    from reachcli import plots
+    from reachcli.artifacts import read_labels
+    from reachcli.valuefn import load_value_function
+
+    cfg = _config(system, config, profile, set_, seed, device)
+    sysm = stages.build_system(cfg)
+    model = checkpoint if checkpoint is not None else _default(config, cfg, profile, "finetune.pt", None)
+    folder = out if out is not None else _default(config, cfg, profile, "plots", None)
+    vf = load_value_function(model, device=stages.resolve_device(cfg.device))
+    x = x or sysm.state_names[0]
+    y = y or sysm.state_names[1]
+    for name in (x, y):
+        if name not in sysm.state_names:
+            raise ReachError(f"--x/--y {name!r}: {sysm.name}'s states are {list(sysm.state_names)}")
+    fixed: dict[str, float] = {}
+    for item in fix or []:
+        k, sep, v = item.partition("=")
+        if not sep or k not in sysm.state_names:
+            raise ReachError(f"--fix {item!r}: expected NAME=VALUE with NAME one of {list(sysm.state_names)}")
+        try:
+            fixed[k] = float(v)
+        except ValueError:
+            raise ReachError(f"--fix {item!r}: {v!r} is not a number") from None
+    if not fixed and cfg.verify.slices:
+        fixed = {k: float(v) for k, v in next(iter(cfg.verify.slices.values())).items()}
+    delta = None
+    if verify_json is not None:
+        try:
+            delta = json.loads(verify_json.read_text())["delta"]
+        except (OSError, ValueError, KeyError) as e:
+            raise ReachError(f"{verify_json}: not a verify.json ({e})") from e
+    truth = load_value_function(ground_truth) if ground_truth is not None else None
+    lab = read_labels(labels, sysm) if labels is not None else None
+    tag = "_".join([x, y, *[f"{k}{v:g}" for k, v in fixed.items()]])
+    p1 = plots.plot_slice(sysm, vf, folder / f"slice_{tag}.png", x, y, fixed, delta, truth, lab, t=time_)
+    logs = [model.with_name(f"{phase}.metrics.jsonl") for phase in ("pretrain", "curriculum", "finetune")]
+    p2 = plots.plot_training(logs, folder / "training.png")
+    _done(p1, "value slice")
+    _done(p2, "training curves")
+
+
+def format_report(r: dict) -> str:
+    """The printed table of verify.json."""
+    rows = [("method", r["method"]), ("epsilon / beta", f"{r['epsilon']:g} / {r['beta']:g}"),
+            ("delta", "empty set" if r["delta"] is None else f"{r['delta']:.5f}"),
+            ("guarantee holds", r.get("guarantee_holds")),
+            ("learned volume", f"{100 * r['learned_volume']:.2f}%"),
+            ("recovered volume", f"{100 * r['recovered_volume']:.2f}%")]
+    for rd in r.get("rounds", []):
+        if rd["violations"] is None:
+            rows.append((f"round {rd['round']}", f"delta {rd['delta']:.4g}: no states above delta "
+                                                f"in {rd['drawn']:,} draws: the verified set is empty"))
+        else:
+            rows.append((f"round {rd['round']}", f"delta {rd['delta']:.4g}: {rd['violations']} violations / "
+                                                f"{rd['samples']:,} rollouts"))
+    if r.get("recheck"):
+        rows.append(("re-check", f"{r['recheck']['violations']} violations / {r['recheck']['samples']:,}"))
+    gt = r.get("ground_truth")
+    if gt:
+        rows += [("MSE vs truth", f"{gt['mse']:.4f}"), ("true safe volume", f"{100 * gt['true_volume']:.2f}%"),
+                 ("FP rate", f"{100 * gt['fp_rate']:.3f}% of the verified set"),
+                 ("FN rate", f"{100 * gt['fn_rate']:.2f}% of the truly safe states")]
+    for name, sl in r.get("slices", {}).items():
+        txt = f"recovered {100 * sl['recovered_volume']:.2f}%, learned {100 * sl['learned_volume']:.2f}%"
+        if "ground_truth" in sl:
+            g = sl["ground_truth"]
+            txt += f", true {100 * g['true_volume']:.2f}%, MSE {g['mse']:.4f}, FP {100 * g['fp_rate']:.3f}%"
+        rows.append((f"slice {name}", txt))
+    rows.append(("time", f"{r['seconds']:.1f} s"))
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{w}}  {v}" for k, v in rows)
+
 
 
 def _ckpt_summary(path: Path) -> str:

@@ -124,6 +124,25 @@ class FinetuneConfig:
 
 
 @dataclass
+class VerifyConfig:
+    """Verification and metrics settings (defaults: the paper's eps = 1e-3, beta = 1e-16, M = 5)."""
+
+    method: str = "scenario"  # scenario | conformal
+    epsilon: float = 1e-3
+    beta: float = 1e-16
+    rounds: int = 5  # M
+    dt: float = 0.0025  # rollout step of the learned policy (the reference's)
+    recheck: bool = True  # re-check the final delta on fresh samples
+    volume_samples: int = 1_000_000  # uniform states for the volumes
+    candidate_batch: int = 100_000  # rejection sampling of states above delta
+    max_candidates: int = 10_000_000
+    conformal_samples: int = 300_000
+    conformal_levels: int = 100
+    chunk: int = 100_000  # states per rollout chunk
+    slices: dict = field(default_factory=dict)  # name -> {state name: value}, e.g. {"K=12": {"K": 12.0}}
+
+
+@dataclass
 class Config:
     """A whole pipeline: the system and every stage's parameters."""
 
@@ -139,6 +158,7 @@ class Config:
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
     finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

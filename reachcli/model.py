@@ -88,7 +88,7 @@ class ValueNetwork(nn.Module):
         backward pass instead of autograd's double backward: about twice as fast on a CPU.
         ``create_graph=False`` detaches the results (policies, verification).
         """
-        with torch.set_grad_enabled(create_graph or torch.is_grad_enabled()):
+        with torch.set_grad_enabled(create_graph):
             f = self.features(t, x)
             h = f
             cos_terms = []

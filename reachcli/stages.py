@@ -417,3 +417,65 @@ def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
     train.run_phase(config, system, model, opt, sched, state, gen, labels, fc.steps, partial_path(out), log,
                     relabel_hook=relabel)
     return _finish(partial_path(out), out)
+
+
+# ---- verification ---------------------------------------------------------------------------------
+def verify(config: Config, model_path: str | Path, out: str | Path, method: str | None = None,
+           ground_truth_path: str | Path | None = None, log=print) -> dict:
+    """delta, verified safe set and recovered volume of a learned V (and metrics against a ground truth)."""
+    import json
+
+    from reachcli import verify as ver
+    from reachcli.artifacts import atomic_path
+    from reachcli.valuefn import load_value_function
+
+    system, device = build_system(config), resolve_device(config.device)
+    vc = config.verify
+    method = method or vc.method
+    if method not in ("scenario", "conformal"):
+        raise ReachError(f"--method {method!r}: expected scenario or conformal")
+    if not (0 < vc.epsilon < 1 and 0 < vc.beta < 1):
+        raise ReachError("config keys 'verify.epsilon' and 'verify.beta' must be in (0, 1)")
+    vf = load_value_function(model_path, device=device)
+    if getattr(vf, "system", None) is not None and vf.system.name != system.name:
+        raise ReachError(f"{model_path}: a value function of {vf.system.name!r}, not {system.name!r}")
+    truth = load_value_function(ground_truth_path) if ground_truth_path is not None else None
+    if truth is not None and truth.system.name != system.name:
+        raise ReachError(f"{ground_truth_path}: a ground truth of {truth.system.name!r}, not {system.name!r}")
+    g = _generator(device, _seed_for(config.seed, 3000))
+    start = time.perf_counter()
+    res = (ver.scenario if method == "scenario" else ver.conformal)(system, vf, vc, g, device, log)
+    delta = res["delta"]
+    vols = ver.volumes(system, vf, delta, vc.volume_samples, g, device)
+    report = {
+        "delta": delta if math.isfinite(delta) else None,
+        "learned_volume": vols["learned_volume"],
+        "recovered_volume": vols["recovered_volume"],
+        "epsilon": vc.epsilon,
+        "beta": vc.beta,
+        "method": method,
+        **{k: v for k, v in res.items() if k != "delta"},
+        "volume_samples": vols["volume_samples"],
+        "dt": vc.dt,
+        "seed": config.seed,
+        "model": str(model_path),
+        "system": system.name,
+        "config_digest": config.digest(),
+        "seconds": time.perf_counter() - start,
+    }
+    slices = {}
+    for name, fixed in vc.slices.items():
+        x = ver.slice_states(system, system.sample_states(vc.volume_samples, g, device=device), fixed)
+        v = vf.value(torch.zeros(x.shape[0], device=device), x)
+        slices[name] = {"fixed": fixed, "learned_volume": float(ver.in_set(system, v, 0.0).float().mean()),
+                        "recovered_volume": float(ver.in_set(system, v, delta).float().mean())
+                        if math.isfinite(delta) else 0.0}
+    if truth is not None:
+        report["ground_truth"] = {"file": str(ground_truth_path),
+                                  **ver.compare(system, vf, truth, delta, vc.volume_samples, g, device)}
+        for name, fixed in vc.slices.items():
+            slices[name]["ground_truth"] = ver.compare(system, vf, truth, delta, vc.volume_samples, g, device, fixed)
+    report["slices"] = slices
+    with atomic_path(out) as tmp:
+        tmp.write_text(json.dumps(report, indent=2, default=float))
+    return report

@@ -91,7 +91,7 @@ def drone_labels(tmp_path_factory):
     (("gen-mpc", *SMOKE, "--shard", "x"), ["--shard 'x'"]),
     (("gen-mpc", *SMOKE, "--profile", "huge"), ["no profile 'huge'"]),
     (("gen-mpc", *SMOKE, "--device", "tpu"), ["--device 'tpu'"]),
-    (("verify", *SMOKE), ["not implemented yet"]),
+    (("verify", *SMOKE, "--method", "magic"), ["--method 'magic'"]),
     (("pretrain", *SMOKE, "--input", "nowhere.h5"), ["nowhere.h5: no such file"]),
 ])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, args, fragments):

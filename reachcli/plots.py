@@ -1,0 +1,119 @@
+"""Figures: value slices with learned, verified and true safe-set contours (the paper's Fig. 3), and
+training curves from the metrics logs. PNG files, readable axes, units and legends."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+
+from reachcli.artifacts import atomic_path  # noqa: E402
+from systems.base import System  # noqa: E402
+
+UNITS = {"z": "m", "vz": "m/s", "K": "", "x": "m", "y": "m", "px": "m", "py": "m", "pz": "m", "vx": "m/s",
+         "vy": "m/s", "v": "m/s", "theta": "rad", "omega": "rad/s"}
+
+
+def _label(name: str) -> str:
+    unit = UNITS.get(name, "")
+    return f"{name} [{unit}]" if unit else name
+
+
+def slice_grid(system: System, xdim: int, ydim: int, fixed: dict[str, float], n: int = 201) -> tuple:
+    """States on an n x n grid over two dimensions of the box; the others at ``fixed`` (default: mid-box)."""
+    sb = system.state_bounds.numpy()
+    xs = np.linspace(sb[xdim, 0], sb[xdim, 1], n)
+    ys = np.linspace(sb[ydim, 0], sb[ydim, 1], n)
+    base = sb.mean(1)
+    for name, value in fixed.items():
+        base[system.state_names.index(name)] = value
+    X, Y = np.meshgrid(xs, ys, indexing="xy")
+    states = np.tile(base, (n * n, 1))
+    states[:, xdim], states[:, ydim] = X.ravel(), Y.ravel()
+    return xs, ys, torch.as_tensor(states, dtype=torch.float32)
+
+
+def plot_slice(system: System, vf, out: str | Path, xdim: str, ydim: str, fixed: dict[str, float],
+               delta: float | None = None, truth=None, labels=None, title: str = "", t: float = 0.0) -> Path:
+    """Heat map of V(x, t) with the learned BRT boundary (dashed), the verified set (solid) and the truth."""
+    i, j = system.state_names.index(xdim), system.state_names.index(ydim)
+    xs, ys, states = slice_grid(system, i, j, fixed)
+    tt = torch.full((states.shape[0],), t)
+    v = vf.value(tt, states).detach().cpu().numpy().reshape(len(ys), len(xs))
+    fig, ax = plt.subplots(figsize=(6.4, 5.0), constrained_layout=True)
+    lim = max(abs(float(np.nanmin(v))), abs(float(np.nanmax(v))), 1e-6)
+    im = ax.pcolormesh(xs, ys, v, cmap="RdBu", vmin=-lim, vmax=lim, shading="auto")
+    fig.colorbar(im, ax=ax, label=f"learned V(x, t={t:g})")
+    handles = []
+    ax.contour(xs, ys, v, levels=[0.0], colors="k", linestyles="--", linewidths=1.5)
+    handles.append(Line2D([], [], color="k", ls="--", label="learned BRT boundary (V = 0)"))
+    if delta is not None and math.isfinite(delta) and np.nanmin(v) < delta < np.nanmax(v):
+        ax.contour(xs, ys, v, levels=[delta], colors="k", linestyles="-", linewidths=2.0)
+        handles.append(Line2D([], [], color="k", ls="-", lw=2, label=f"verified safe set (V = delta = {delta:.3g})"))
+    if truth is not None:
+        g = truth.value(tt.double(), states.double()).detach().cpu().numpy().reshape(len(ys), len(xs))
+        ax.contour(xs, ys, g, levels=[0.0], colors="gold", linestyles="-", linewidths=2.0)
+        handles.append(Line2D([], [], color="gold", lw=2, label="ground-truth BRT boundary"))
+    if labels is not None:
+        near = np.ones(len(labels.t), dtype=bool)
+        sb = system.state_bounds.numpy()
+        for name, value in fixed.items():
+            k = system.state_names.index(name)
+            width = 0.1 * (sb[k, 1] - sb[k, 0])
+            near &= np.abs(labels.x[:, k] - value) <= width
+        if near.any():
+            ax.scatter(labels.x[near, i], labels.x[near, j], c=labels.v[near], cmap="RdBu", vmin=-lim, vmax=lim,
+                       s=6, edgecolors="0.3", linewidths=0.2)
+            handles.append(Line2D([], [], marker="o", ls="", color="0.5", label=f"labels near the slice ({near.sum()})",
+                                  markersize=4))
+    fixed_txt = ", ".join(f"{k} = {v:g}" for k, v in fixed.items())
+    ax.set_xlabel(_label(xdim))
+    ax.set_ylabel(_label(ydim))
+    ax.set_title(title or f"{system.name}: V at t = {t:g}" + (f", {fixed_txt}" if fixed_txt else ""))
+    ax.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.85)
+    return _save(fig, out)
+
+
+def plot_training(metrics: list[str | Path], out: str | Path) -> Path:
+    """Losses, lambda and the window over the steps of each phase's metrics log."""
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.0), constrained_layout=True)
+    offset = 0
+    for path in metrics:
+        path = Path(path)
+        if not path.exists():
+            continue
+        recs = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+        if not recs:
+            continue
+        phase = recs[0]["phase"]
+        step = np.array([r["step"] for r in recs]) + offset
+        axes[0].semilogy(step, [max(r["data"], 1e-12) for r in recs], label=f"{phase}: data")
+        if phase != "pretrain":
+            axes[0].semilogy(step, [max(r["pde"], 1e-12) for r in recs], ls="--", label=f"{phase}: PDE residual")
+            axes[1].semilogy(step, [r["lam"] for r in recs], label=phase)
+        axes[2].plot(step, [r["window"] for r in recs], label=phase)
+        offset = int(step[-1])
+    axes[0].set_title("losses (means)")
+    axes[1].set_title("lambda")
+    axes[2].set_title("window start t [s]")
+    for ax in axes:
+        ax.set_xlabel("step (all phases)")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    return _save(fig, out)
+
+
+def _save(fig, out: str | Path) -> Path:
+    out = Path(out)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=130, format="png")
+    plt.close(fig)
+    return out
