@@ -32,9 +32,8 @@ test: $(STAMP)
 # whatever PROFILE says. The venv is an order-only prerequisite: reinstalling redoes no stage.
 D2 := artifacts/drone2d/$(PROFILE)
 
-drone2d: $(D2)/finetune.pt $(D2)/groundtruth.h5
-	@$(REACH) info $(D2)/finetune.pt | grep -E "^  (phase|step|lambda|history) "
-	@$(REACH) info $(D2)/groundtruth.h5 | grep -E "solver"
+drone2d: $(D2)/verify.json $(D2)/plots/training.png
+	@$(REACH) summary $(D2)
 
 artifacts/drone2d/%/mpc.h5: pipelines/drone2d.yaml | $(STAMP)
 	$(REACH) gen-mpc --config $< --profile $* --device $(DEVICE) --out $@
@@ -54,6 +53,15 @@ artifacts/drone2d/%/finetune.pt: artifacts/drone2d/%/curriculum.pt | $(STAMP)
 
 artifacts/drone2d/%/groundtruth.h5: pipelines/drone2d.yaml | $(STAMP)
 	$(REACH) ground-truth --config $< --profile $* --device $(DEVICE) --out $@
+
+artifacts/drone2d/%/verify.json: artifacts/drone2d/%/finetune.pt artifacts/drone2d/%/groundtruth.h5 | $(STAMP)
+	$(REACH) verify --config pipelines/drone2d.yaml --profile $* --device $(DEVICE) --checkpoint $< \
+	  --ground-truth artifacts/drone2d/$*/groundtruth.h5 --out $@
+
+artifacts/drone2d/%/plots/training.png: artifacts/drone2d/%/verify.json | $(STAMP)
+	$(REACH) plot --config pipelines/drone2d.yaml --profile $* --device $(DEVICE) \
+	  --checkpoint artifacts/drone2d/$*/finetune.pt --verify $< --ground-truth artifacts/drone2d/$*/groundtruth.h5 \
+	  --labels artifacts/drone2d/$*/boot.h5 --x z --y vz --fix K=12 --out artifacts/drone2d/$*/plots
 
 # ---- case studies of later issues ----------------------------------------------------------
 quadrotor f1tenth pubsub:

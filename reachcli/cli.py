@@ -180,6 +180,48 @@ def plot_cmd(
     _done(p2, "training curves")
 
 
+@app.command("summary")
+def summary_cmd(folder: Annotated[Path, typer.Argument(help="A case's artifact folder, e.g. artifacts/drone2d/cpu.")]):
+    """The table a pipeline ends with: volumes, delta, MSE, FP rate, true safe volume, time per stage."""
+    from reachcli.artifacts import read_attrs
+    from reachcli.train import load_checkpoint
+
+    if not folder.is_dir():
+        raise ReachError(f"{folder}: no such folder")
+    rows, total = [], 0.0
+    for name, what in (("mpc.h5", "gen-mpc"), ("boot.h5", "bootstrap"), ("pretrain.pt", "pretrain"),
+                       ("curriculum.pt", "curriculum"), ("finetune.pt", "finetune"),
+                       ("groundtruth.h5", "ground-truth"),
+                       ("verify.json", "verify")):
+        path = folder / name
+        if not path.exists():
+            continue
+        if name.endswith(".h5"):
+            a = read_attrs(path)
+            sec = float(a.get("seconds") or (a.get("solver") or {}).get("seconds") or 0.0)
+            extra = f"{a['num_labels']:,} labels" if "num_labels" in a else \
+                f"grid {'x'.join(map(str, a['solver']['grid_shape']))}"
+        elif name.endswith(".pt"):
+            ck = load_checkpoint(path)
+            sec = float(ck.get("seconds", 0.0))
+            extra = f"{ck['step']:,} steps, lambda {ck['lambda']:.3g}"
+        else:
+            r = json.loads(path.read_text())
+            sec = float(r["seconds"])
+            extra = f"{r['method']}, delta {r['delta']}"
+        total += sec
+        rows.append((what, sec, extra))
+    typer.echo(f"{'stage':<14} {'seconds':>9}  detail")
+    for what, sec, extra in rows:
+        typer.echo(f"{what:<14} {sec:>9.1f}  {extra}")
+    typer.echo(f"{'total':<14} {total:>9.1f}  ({total / 60:.1f} min)")
+    vj = folder / "verify.json"
+    if vj.exists():
+        r = json.loads(vj.read_text())
+        typer.echo("")
+        typer.echo(format_report(r))
+
+
 def format_report(r: dict) -> str:
     """The printed table of verify.json."""
     rows = [("method", r["method"]), ("epsilon / beta", f"{r['epsilon']:g} / {r['beta']:g}"),

@@ -108,6 +108,7 @@ def bootstrap(config: Config, inp: str | Path, out: str | Path) -> Path:
         raise ReachError(f"{inp}: the label set carries no trajectories to bootstrap (make it with gen-mpc)")
     dt = float(src.attrs.get("dt"))
     cfg = config.bootstrap
+    start = time.perf_counter()
     t, x, v = bootstrap_labels(system, src.traj_x, src.traj_t0, dt, cfg.keep_initial, cfg.box_margin)
     attrs = {
         **provenance(config, "bootstrap", [inp]),
@@ -118,6 +119,7 @@ def bootstrap(config: Config, inp: str | Path, out: str | Path) -> Path:
         "bootstrap": config.to_dict()["bootstrap"],
         "parent_config_digest": src.attrs.get("config_digest"),
         "shard": "",
+        "seconds": time.perf_counter() - start,
     }
     return write_labels(out, LabelSet(t=t, x=x, v=v, attrs=attrs))
 
@@ -189,7 +191,8 @@ def _state_from(ck: dict, phase: str | None = None):
 
     return TrainState(phase=phase or ck["phase"], step=int(ck["step"]), lam=float(ck["lambda"]),
                       refinements=int(ck.get("refinements", 0)), pending_refine=bool(ck.get("pending_refine")),
-                      labels_path=str(ck.get("labels_path", "")), history=list(ck.get("history", [])))
+                      labels_path=str(ck.get("labels_path", "")), history=list(ck.get("history", [])),
+                      seconds=float(ck.get("seconds", 0.0)))
 
 
 def _check_ckpt_system(path, ck: dict, system: System) -> None:
@@ -326,6 +329,7 @@ def curriculum(config: Config, inp: str | Path | None, init: str | Path | None, 
             if state.step >= cc.steps:
                 raise ReachError(f"{init}: its curriculum is already complete (step {state.step} of {cc.steps})")
         elif ick["phase"] == "pretrain":
+            state.seconds = 0.0
             state.history = [*ick.get("history", []), ["pretrain", int(ick["step"])]]
             state.labels_path = str(ick.get("labels_path", ""))
         else:

@@ -42,6 +42,7 @@ class TrainState:
     pending_refine: bool = False  # the segment stopped where a refinement is due; its labels come next
     labels_path: str = ""  # the label set in use
     history: list = field(default_factory=list)  # (phase, steps) of the phases before this one
+    seconds: float = 0.0  # wall time spent in this phase's steps, over all resumes
 
 
 class Labels:
@@ -117,6 +118,7 @@ def save_checkpoint(path: str | Path, model: ValueNetwork, opt: torch.optim.Opti
         "pending_refine": state.pending_refine,
         "labels_path": state.labels_path,
         "history": state.history,
+        "seconds": state.seconds,
         "rng": gen.get_state(),
         "rng_device": str(gen.device),
         "system": config.system,
@@ -278,6 +280,7 @@ def run_phase(
     due = set(refine_steps(config, big_t)) if state.phase == "curriculum" else set()
     start = time.perf_counter()
     first = state.step
+    base_seconds = state.seconds
     with bar(state.phase, end_step) as pb:
         while state.step < end_step:
             t_lo = window_start(config, state.phase, state.step, big_t)
@@ -300,6 +303,7 @@ def run_phase(
             if relabel_hook is not None and state.step % config.finetune.relabel_every == 0 and state.step < end_step:
                 labels = relabel_hook(state)
             done = state.step - first
+            state.seconds = base_seconds + time.perf_counter() - start
             rate = done / max(time.perf_counter() - start, 1e-9)
             if state.step % tc.log_every == 0 or state.step == end_step or refined:
                 extra = {}
