@@ -6,7 +6,7 @@ VENV := .venv
 REACH := $(VENV)/bin/reach
 STAMP := $(VENV)/.installed
 
-.PHONY: install test lint drone2d quadrotor f1tenth pubsub clean-artifacts help
+.PHONY: install test lint drone2d drone2d-ablation quadrotor f1tenth pubsub clean-artifacts help
 .SECONDARY:
 
 help:
@@ -62,6 +62,9 @@ artifacts/drone2d/%/plots/training.png: artifacts/drone2d/%/verify.json | $(STAM
 	$(REACH) plot --config pipelines/drone2d.yaml --profile $* --device $(DEVICE) \
 	  --checkpoint artifacts/drone2d/$*/finetune.pt --verify $< --ground-truth artifacts/drone2d/$*/groundtruth.h5 \
 	  --labels artifacts/drone2d/$*/boot.h5 --x z --y vz --fix K=12 --out artifacts/drone2d/$*/plots
+
+drone2d-ablation: $(D2)/boot.h5 $(D2)/groundtruth.h5
+	$(VENV)/bin/python benchmarks/ablation.py --profile $(PROFILE)
 
 # ---- case studies of later issues ----------------------------------------------------------
 quadrotor f1tenth pubsub:

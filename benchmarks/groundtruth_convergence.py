@@ -58,23 +58,25 @@ def main() -> None:
     box = s.state_bounds.tolist()
     spacing = [(hi - lo) / (n - 1) for (lo, hi), n in zip(dom, g, strict=True)]
     box_grid = [int(round((hi - lo) / h)) + 1 for (lo, hi), h in zip(box, spacing, strict=True)]
-    runs = [
-        run(cfg, [], "pipeline grid", x, x12),
-        run(cfg, [f"ground_truth.grid={half}"], "half resolution (z, vz)", x, x12),
-        run(cfg, [f"ground_truth.grid={[g[0], g[1], 2 * g[2] - 1]}"], "twice the K points", x, x12),
-        run(cfg, [f"ground_truth.grid={box_grid}", f"ground_truth.domain={box}"], "domain = the box only", x, x12),
+    variants = [
+        ([], "pipeline grid"),
+        ([f"ground_truth.grid={half}"], "half resolution (z, vz)"),
+        ([f"ground_truth.grid={[g[0], g[1], 2 * g[2] - 1]}"], "twice the K points"),
+        ([f"ground_truth.grid={box_grid}", f"ground_truth.domain={box}"], "domain = the box only"),
     ]
-    ref = runs[0]
     print(f"drone2d ground truth, profile {cfg.profile}, {cfg.samples:,} uniform states of the box, t = 0")
     print(f"{'variant':<26} {'grid':>13} {'points':>10} {'steps':>6} {'time s':>7} {'safe %':>7} {'K=12 %':>7} "
-          f"{'max|dV|':>8} {'mean|dV|':>9} {'sign %':>7} {'safer %':>8}")
-    for r in runs:
+          f"{'max|dV|':>8} {'mean|dV|':>9} {'sign %':>7} {'safer %':>8}", flush=True)
+    ref = None
+    for overrides, label in variants:
+        r = run(cfg, overrides, label, x, x12)
+        ref = ref or r
         d = (r["v"] - ref["v"]).abs()
         sign = float(((r["v"] > 0) != (ref["v"] > 0)).float().mean()) * 100
         safer = float(((r["v"] > 0) & (ref["v"] <= 0)).float().mean()) * 100
         print(f"{r['label']:<26} {r['grid']:>13} {r['points']:>10,} {r['steps']:>6} {r['seconds']:>7.1f} "
               f"{100 * r['safe']:>7.2f} {100 * r['safe12']:>7.2f} {float(d.max()):>8.4f} {float(d.mean()):>9.5f} "
-              f"{sign:>7.3f} {safer:>8.3f}")
+              f"{sign:>7.3f} {safer:>8.3f}", flush=True)
     print("dV, sign and safer compare each variant with the pipeline grid; 'safer': the variant says safe, "
           "the pipeline grid says unsafe.")
 

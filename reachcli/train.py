@@ -316,4 +316,6 @@ def run_phase(
                           lam=f"{res.lam:.3g}", t=f"{t_now:.3f}", steps_s=f"{rate:.1f}")
             if state.step % tc.checkpoint_every == 0 or refined or state.step == end_step:
                 save_checkpoint(partial, model, opt, sched, state, gen, config, system)
+    if first >= end_step:  # nothing to do (zero steps): the output is the input's state
+        save_checkpoint(partial, model, opt, sched, state, gen, config, system)
     return state, labels
