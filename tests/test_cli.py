@@ -46,6 +46,23 @@ def test_smoke_pipeline(tmp_path):
     assert r.returncode == 0, r.stderr
     info = reach("info", gt)
     assert info.returncode == 0 and "groundtruth" in info.stdout and "[values]" in info.stdout
+    # the training stages, verify, plot and summary through the CLI
+    pre, cur, fin = tmp_path / "pretrain.pt", tmp_path / "curriculum.pt", tmp_path / "finetune.pt"
+    for args in (("pretrain", "--input", boot, "--out", pre),
+                 ("curriculum", "--checkpoint", pre, "--input", boot, "--out", cur),
+                 ("finetune", "--checkpoint", cur, "--out", fin),
+                 ("verify", "--checkpoint", fin, "--ground-truth", gt, "--out", tmp_path / "verify.json")):
+        r = reach(args[0], *SMOKE, *args[1:])
+        assert r.returncode == 0, (args[0], r.stderr)
+    assert "recovered volume" in r.stdout and "MSE vs truth" in r.stdout
+    info = reach("info", fin)
+    assert info.returncode == 0 and "finetune" in info.stdout and "history" in info.stdout
+    r = reach("plot", *SMOKE, "--checkpoint", fin, "--verify", tmp_path / "verify.json", "--ground-truth", gt,
+              "--labels", boot, "--out", tmp_path / "plots")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "plots" / "slice_z_vz_K12.png").stat().st_size > 10_000
+    r = reach("summary", tmp_path)
+    assert r.returncode == 0 and "curriculum" in r.stdout and "total" in r.stdout
     # same config and seed: the same labels
     again = tmp_path / "again.h5"
     assert reach("gen-mpc", *SMOKE, "--out", again).returncode == 0
