@@ -174,6 +174,14 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
 
 
+_SCALARS = {
+    bool: (lambda v: isinstance(v, bool), "true or false"),
+    int: (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer"),
+    float: (lambda v: isinstance(v, int | float) and not isinstance(v, bool), "a number"),
+    str: (lambda v: isinstance(v, str), "a string"),
+}
+
+
 def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
     origin = typing.get_origin(tp)
     if origin in (Union, types.UnionType):
@@ -204,27 +212,16 @@ def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
         if not isinstance(value, dict):
             raise ReachError(f"{source}: config key '{key}' must be a mapping, got {value!r}")
         return dict(value)
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ReachError(f"{source}: config key '{key}' must be true or false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ReachError(f"{source}: config key '{key}' must be an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, str):  # YAML 1.1 reads 1e5 or 1.0e5 as a string
+    if tp in _SCALARS:
+        if tp is float and isinstance(value, str):  # YAML 1.1 reads 1e5 or 1.0e5 as a string
             try:
                 value = float(value)
             except ValueError:
                 pass
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ReachError(f"{source}: config key '{key}' must be a number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ReachError(f"{source}: config key '{key}' must be a string, got {value!r}")
-        return value
+        ok, what = _SCALARS[tp]
+        if not ok(value):
+            raise ReachError(f"{source}: config key '{key}' must be {what}, got {value!r}")
+        return float(value) if tp is float else value
     raise ReachError(f"{source}: config key '{key}' has an unsupported type {_type_name(tp)}")
 
 
