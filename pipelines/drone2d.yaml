@@ -15,6 +15,7 @@ mpc:
   samples: 100            # N
   iterations: 10          # R (the reference passes 10 for the drones)
   dt: 0.02
+  integrator: euler       # the paper's; rk4 removes Euler's O(dt) bias (0.12 m over a 1.2 s free fall)
   perturbation: gaussian
   update: best
   noise_std: [1.4142136]  # the reference's eps_var = 2 used as a variance
@@ -89,6 +90,7 @@ verify:
   beta: 1.0e-16
   rounds: 5               # M
   dt: 0.0025              # the reference's rollout step
+  integrator: euler
   recheck: true
   volume_samples: 1000000
   candidate_batch: 100000
@@ -107,6 +109,7 @@ profiles:
     mpc:
       num_states: 1000
       batch_size: 100
+      integrator: rk4     # labels without Euler's bias: the MSE is measured against continuous time
     train:
       pde_points: 8000
       data_points: 2000
@@ -118,7 +121,8 @@ profiles:
     finetune:
       steps: 1350
     verify:
-      dt: 0.005
+      dt: 0.01
+      integrator: rk4
   smoke:
     mpc:
       num_states: 40

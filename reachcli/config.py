@@ -34,7 +34,8 @@ class MPCConfig:
     batch_size: int = 100  # states solved together; one horizon each under per_batch sampling
     samples: int = 100  # N, perturbed control sequences per iteration
     iterations: int = 10  # R, sampling iterations
-    dt: float = 0.02  # Euler step
+    dt: float = 0.02  # integration step
+    integrator: str = "euler"  # euler (the paper's) | rk4 (no O(dt) bias in the labels)
     perturbation: str = "gaussian"  # gaussian | uniform (Remark 3)
     update: str = "best"  # best | weighted (Remark 3; weighted = MPPI-style softmax mean)
     temperature: float = 0.1  # softmax temperature of the weighted update
@@ -132,6 +133,7 @@ class VerifyConfig:
     beta: float = 1e-16
     rounds: int = 5  # M
     dt: float = 0.0025  # rollout step of the learned policy (the reference's)
+    integrator: str = "euler"  # euler (the reference's) | rk4
     recheck: bool = True  # re-check the final delta on fresh samples
     volume_samples: int = 1_000_000  # uniform states for the volumes
     candidate_batch: int = 100_000  # rejection sampling of states above delta

@@ -30,9 +30,22 @@ INF = float("inf")
 
 
 # ---- building blocks --------------------------------------------------------------------------
-def euler_step(system: System, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
-    """One forward-Euler step, made canonical (angles wrapped, quaternions renormalised)."""
-    return system.wrap_state(x + dt * system.dynamics(x, u))
+def step(system: System, x: torch.Tensor, u: torch.Tensor, dt: float, method: str = "euler") -> torch.Tensor:
+    """One integration step with the control held, made canonical (angles wrapped, quaternions renormalised).
+
+    ``euler`` is the paper's and the reference's; ``rk4`` (as in the reference's later branch) removes
+    Euler's O(dt) bias, e.g. the 0.12 m by which Euler at dt = 0.02 shortens a 1.2 s free fall.
+    """
+    if method == "euler":
+        return system.wrap_state(x + dt * system.dynamics(x, u))
+    k1 = system.dynamics(x, u)
+    k2 = system.dynamics(x + 0.5 * dt * k1, u)
+    k3 = system.dynamics(x + 0.5 * dt * k2, u)
+    k4 = system.dynamics(x + dt * k3, u)
+    return system.wrap_state(x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4))
+
+
+INTEGRATORS = ("euler", "rk4")
 
 
 def clip_to_box(system: System, x: torch.Tensor) -> torch.Tensor:
@@ -48,6 +61,7 @@ def rollout_cost(
     steps: torch.Tensor,
     dt: float,
     terminal: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    method: str = "euler",
 ) -> torch.Tensor:
     """Cost ``min_{h <= k} l(x_h)`` of time-major control sequences ``[H, ..., m]`` from ``x0 [..., n]``.
 
@@ -63,7 +77,7 @@ def rollout_cost(
         u = controls[h]
         if clamp:
             u = system.clamp_control(x, u)
-        x = euler_step(system, x, u, dt)
+        x = step(system, x, u, dt, method)
         if h < k_min:
             cost = torch.minimum(cost, system.boundary(x))
         else:
@@ -84,6 +98,7 @@ def rollout_trajectory(
     policy: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
     t0: torch.Tensor | None = None,
     switch: torch.Tensor | None = None,
+    method: str = "euler",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """States ``[B, H+1, n]`` and executed controls ``[B, H, m]``, NaN past each state's horizon.
 
@@ -99,7 +114,7 @@ def rollout_trajectory(
             t = t0 + h * dt
             u = torch.where((switch <= h).unsqueeze(-1), policy(t, clip_to_box(system, x)), u)
         u = system.clamp_control(x, u)
-        x = euler_step(system, x, u, dt)
+        x = step(system, x, u, dt, method)
         us.append(u)
         xs.append(x)
     traj_x, traj_u = torch.stack(xs, 1), torch.stack(us, 1)
@@ -195,7 +210,7 @@ def optimize(
     noise = NoiseSource(generator)
     for _ in range(iterations):
         u = perturb(nom, cfg, std, lo, hi, noise)
-        j = rollout_cost(system, xs, u, ks, cfg.dt, term)
+        j = rollout_cost(system, xs, u, ks, cfg.dt, term, cfg.integrator)
         j_top, idx = (s * j).max(1)
         j_top = s * j_top
         u_top = u[:, rows, idx]
@@ -282,10 +297,10 @@ def solve_batch(
                                   generator, terminal)
             nominal = torch.cat([nominal, nominal_controls(system, cfg, x0, h_max)[:, nominal.shape[1]:]], 1)
         # continue the nominal with the learned policy from the switch step on
-        _, nominal = rollout_trajectory(system, x0, nominal, steps, dt, policy, t0, switch)
+        _, nominal = rollout_trajectory(system, x0, nominal, steps, dt, policy, t0, switch, cfg.integrator)
         nominal = torch.nan_to_num(nominal, nan=0.0)
     best_u, _ = optimize(system, x0, steps, nominal, cfg, iters_full, generator, history=history)
-    traj_x, traj_u = rollout_trajectory(system, x0, best_u, steps, dt)
+    traj_x, traj_u = rollout_trajectory(system, x0, best_u, steps, dt, method=cfg.integrator)
     lx = system.boundary(torch.nan_to_num(traj_x, nan=0.0))
     idx = torch.arange(h_max + 1, device=x0.device)
     lx = torch.where(idx[None, :] <= steps[:, None], lx, INF)
@@ -346,6 +361,7 @@ def validate(cfg: MPCConfig) -> None:
         (0.0 <= cfg.warm_start_fraction <= 1.0, "mpc.warm_start_fraction", "must be in [0, 1]"),
         (cfg.time_margin >= 0, "mpc.time_margin", "must be >= 0"),
         (cfg.temperature > 0, "mpc.temperature", "must be > 0"),
+        (cfg.integrator in INTEGRATORS, "mpc.integrator", "must be euler or rk4"),
     ]
     for ok, key, why in checks:
         if not ok:

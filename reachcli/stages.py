@@ -256,7 +256,7 @@ def policy_labels(config: Config, system: System, vf, index: int, out: str | Pat
         t0 = big_t - steps.to(x0.dtype) * fc.dt
         zeros = torch.zeros(size, k, system.control_dim, device=device)
         traj_x, _ = mpc.rollout_trajectory(system, x0, zeros, steps, fc.dt, vf.safe_control, t0,
-                                           torch.zeros_like(steps))
+                                           torch.zeros_like(steps), config.mpc.integrator)
         t, x, v = bootstrap_labels(system, traj_x.cpu().numpy(), t0.cpu().numpy(), fc.dt,
                                    config.bootstrap.keep_initial, config.bootstrap.box_margin)
         keep = np.abs(t) < fc.dt / 2

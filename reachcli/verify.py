@@ -18,7 +18,7 @@ import torch
 
 from reachcli.config import VerifyConfig
 from reachcli.errors import ReachError
-from reachcli.mpc import clip_to_box, euler_step
+from reachcli.mpc import clip_to_box, step
 from systems.base import System
 
 
@@ -64,7 +64,8 @@ def epsilon_bound(k: int, n: int, beta: float) -> float:
 
 
 # ---- rollouts under the learned policy ------------------------------------------------------------
-def rollout_costs(system: System, vf, x0: torch.Tensor, dt: float, chunk: int = 100_000) -> torch.Tensor:
+def rollout_costs(system: System, vf, x0: torch.Tensor, dt: float, chunk: int = 100_000,
+                  method: str = "euler") -> torch.Tensor:
     """min_k l(x_k) along the learned safe policy from t = 0 to T (forward Euler, dt); network at the
     box-clipped state, dynamics on the true one."""
     big_t = float(system.horizon)
@@ -77,7 +78,7 @@ def rollout_costs(system: System, vf, x0: torch.Tensor, dt: float, chunk: int = 
             t = torch.full((x.shape[0],), k * dt, dtype=x.dtype, device=x.device)
             u = vf.safe_control(t, clip_to_box(system, x)).to(x.dtype)
             u = system.clamp_control(x, u)
-            x = euler_step(system, x, u, dt)
+            x = step(system, x, u, dt, method)
             cost = torch.minimum(cost, system.boundary(x))
         out.append(cost)
     return torch.cat(out) if out else torch.zeros(0, device=x0.device)
@@ -133,7 +134,7 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
             rounds.append({"round": r + 1, "delta": delta, "drawn": drawn, "samples": 0, "violations": None})
             break
         v = vf.value(torch.zeros(n, device=device), x)
-        bad = is_violation(system, rollout_costs(system, vf, x, cfg.dt, cfg.chunk))
+        bad = is_violation(system, rollout_costs(system, vf, x, cfg.dt, cfg.chunk, cfg.integrator))
         nv = int(bad.sum())
         sec = time.perf_counter() - t0
         rounds.append({"round": r + 1, "delta": delta, "samples": n, "drawn": drawn, "violations": nv,
@@ -153,7 +154,7 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
         if x is None:
             recheck = {"samples": 0, "drawn": drawn, "violations": None}
         else:
-            nv = int(is_violation(system, rollout_costs(system, vf, x, cfg.dt, cfg.chunk)).sum())
+            nv = int(is_violation(system, rollout_costs(system, vf, x, cfg.dt, cfg.chunk, cfg.integrator)).sum())
             recheck = {"samples": n, "drawn": drawn, "violations": nv, "seconds": time.perf_counter() - t0,
                        "epsilon_bound": epsilon_bound(nv, n, cfg.beta)}
             log(f"re-check: delta {delta:.4g}, {nv} violations among {n:,} fresh rollouts")
@@ -168,7 +169,7 @@ def conformal(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device,
     t0 = time.perf_counter()
     x = system.sample_states(n, g, device=device)
     v = vf.value(torch.zeros(n, device=device), x)
-    bad = is_violation(system, rollout_costs(system, vf, x, cfg.dt, cfg.chunk))
+    bad = is_violation(system, rollout_costs(system, vf, x, cfg.dt, cfg.chunk, cfg.integrator))
     sec = time.perf_counter() - t0
     s = system.sign
     vs = s * v  # larger = safer in both modes

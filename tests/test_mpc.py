@@ -128,3 +128,19 @@ def test_bad_settings_are_named():
     with pytest.raises(ReachError, match="mpc.perturbation"):
         mpc.validate(small(perturbation="cauchy"))
     assert mpc.noise_std(s, small()) == [pytest.approx(math.sqrt(2))]
+
+
+def test_rk4_removes_eulers_bias_in_free_fall():
+    s = Drone2D()
+    x = torch.tensor([[1.5, 1.0, 0.0]])  # K = 0: free fall, z(T) = 1.5 + 1.2 - 4.9 * 1.44
+    u = torch.zeros(1, 1)
+    z_true = 1.5 + 1.2 - 4.9 * 1.2**2
+    for method, tol in (("rk4", 1e-5), ("euler", 0.2)):
+        xe = x
+        for _ in range(60):
+            xe = mpc.step(s, xe, u, 0.02, method)
+        assert abs(float(xe[0, 0]) - z_true) < tol
+    euler = x
+    for _ in range(60):
+        euler = mpc.step(s, euler, u, 0.02, "euler")
+    assert float(euler[0, 0]) - z_true == pytest.approx(9.8 * 1.2 * 0.01, rel=1e-3)  # g T dt / 2 too high
