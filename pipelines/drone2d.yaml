@@ -107,8 +107,9 @@ profiles:
       grid: [941, 681, 49]  # dz = 0.025, dvz = 0.05, dK = 0.25 (a GPU's size)
   cpu:
     mpc:
-      num_states: 1000
-      batch_size: 100
+      num_states: 5000    # the reference's drone run: 5 batches of 1000 (MPC is cheap next to training)
+      batch_size: 1000
+      iterations: 20      # less suboptimal labels: their bias pulls V (and the safe set) down
       integrator: rk4     # labels without Euler's bias: the MSE is measured against continuous time
     train:
       pde_points: 8000

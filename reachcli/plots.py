@@ -95,9 +95,9 @@ def plot_training(metrics: list[str | Path], out: str | Path) -> Path:
             continue
         phase = recs[0]["phase"]
         step = np.array([r["step"] for r in recs]) + offset
-        axes[0].semilogy(step, [max(r["data"], 1e-12) for r in recs], label=f"{phase}: data")
+        axes[0].semilogy(step, _positive(recs, "data"), label=f"{phase}: data")
         if phase != "pretrain":
-            axes[0].semilogy(step, [max(r["pde"], 1e-12) for r in recs], ls="--", label=f"{phase}: PDE residual")
+            axes[0].semilogy(step, _positive(recs, "pde"), ls="--", label=f"{phase}: PDE residual")
             axes[1].semilogy(step, [r["lam"] for r in recs], label=phase)
         axes[2].plot(step, [r["window"] for r in recs], label=phase)
         offset = int(step[-1])
@@ -109,6 +109,11 @@ def plot_training(metrics: list[str | Path], out: str | Path) -> Path:
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
     return _save(fig, out)
+
+
+def _positive(recs: list[dict], key: str) -> list[float]:
+    """A loss with nothing to fit (no labels in the window yet) is 0: leave it out of a log plot."""
+    return [r[key] if r[key] > 0 else np.nan for r in recs]
 
 
 def _save(fig, out: str | Path) -> Path:
