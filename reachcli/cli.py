@@ -351,7 +351,8 @@ def info_cmd(file: Annotated[Path, typer.Argument(help="An artifact: label set, 
 
         ck = load_checkpoint(file)
         typer.echo(f"{file}  (checkpoint, {file.stat().st_size / 1e6:.2f} MB)")
-        for k in ("phase", "step", "lambda", "refinements", "pending_refine", "labels_path", "history", "system",
+        for k in ("phase", "step", "lambda", "refinements", "pending_refine", "labels_path", "history", "parents",
+                  "seconds", "system",
                   "system_name", "state_names", "horizon", "mode", "seed", "config_digest", "model_config"):
             typer.echo(f"  {k:<22} {ck.get(k)}")
         n = sum(v.numel() for v in ck["model"].values())

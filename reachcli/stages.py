@@ -192,7 +192,7 @@ def _state_from(ck: dict, phase: str | None = None):
     return TrainState(phase=phase or ck["phase"], step=int(ck["step"]), lam=float(ck["lambda"]),
                       refinements=int(ck.get("refinements", 0)), pending_refine=bool(ck.get("pending_refine")),
                       labels_path=str(ck.get("labels_path", "")), history=list(ck.get("history", [])),
-                      seconds=float(ck.get("seconds", 0.0)))
+                      seconds=float(ck.get("seconds", 0.0)), parents=list(ck.get("parents", [])))
 
 
 def _check_ckpt_system(path, ck: dict, system: System) -> None:
@@ -286,7 +286,7 @@ def pretrain(config: Config, inp: str | Path, out: str | Path) -> Path:
     model = train.build_model(system, config.model, device)
     opt = train.make_optimizer(model, config.train.lr)
     gen = _generator(device, _seed_for(config.seed, 1))
-    state = train.TrainState(phase="pretrain", labels_path=str(inp))
+    state = train.TrainState(phase="pretrain", labels_path=str(inp), parents=[str(inp)])
     ck = _resumable(config, out, "pretrain")
     if ck is not None:
         _restore(ck, model, opt, None, gen)
@@ -315,7 +315,6 @@ def curriculum(config: Config, inp: str | Path | None, init: str | Path | None, 
     opt = train.make_optimizer(model, config.train.lr)
     gen = _generator(device, _seed_for(config.seed, 1))
     state = train.TrainState(phase="curriculum", lam=cc.lambda_init)
-    parents = [str(p) for p in (inp, init) if p is not None]
     ck = _resumable(config, out, "curriculum")
     if ck is not None:
         _restore(ck, model, opt, None, gen)
@@ -342,6 +341,8 @@ def curriculum(config: Config, inp: str | Path | None, init: str | Path | None, 
             raise ReachError(f"--from-time {from_time}: the checkpoint's window starts at t = {now:.4f}")
     if state.pending_refine and inp is None:
         raise ReachError(f"{init}: a refinement is due here; give its labels with --input (reach refine)")
+    if ck is None:
+        state.parents = [str(p) for p in (init, inp) if p is not None]
     if inp is not None:
         state.labels_path = str(inp)
         state.pending_refine = False
@@ -363,7 +364,6 @@ def curriculum(config: Config, inp: str | Path | None, init: str | Path | None, 
     log = train.MetricsLog(metrics_path(out), "curriculum", state.step)
     train.run_phase(config, system, model, opt, None, state, gen, labels, end, partial_path(out), log,
                     refine_hook=refine_hook)
-    del parents
     return _finish(partial_path(out), out)
 
 
@@ -405,7 +405,7 @@ def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
             g["lr"] = fc.lr
             g["initial_lr"] = fc.lr
         sched = torch.optim.lr_scheduler.ExponentialLR(opt, fc.lr_decay)
-        state = train.TrainState(phase="finetune", lam=float(ick["lambda"]),
+        state = train.TrainState(phase="finetune", lam=float(ick["lambda"]), parents=[str(init)],
                                  history=[*ick.get("history", []), [ick["phase"], int(ick["step"])]])
 
     def relabel(st: train.TrainState):

@@ -43,6 +43,7 @@ class TrainState:
     labels_path: str = ""  # the label set in use
     history: list = field(default_factory=list)  # (phase, steps) of the phases before this one
     seconds: float = 0.0  # wall time spent in this phase's steps, over all resumes
+    parents: list = field(default_factory=list)  # the artifacts this phase started from
 
 
 class Labels:
@@ -119,6 +120,7 @@ def save_checkpoint(path: str | Path, model: ValueNetwork, opt: torch.optim.Opti
         "labels_path": state.labels_path,
         "history": state.history,
         "seconds": state.seconds,
+        "parents": state.parents,
         "rng": gen.get_state(),
         "rng_device": str(gen.device),
         "system": config.system,

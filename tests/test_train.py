@@ -142,7 +142,7 @@ def test_finetune_and_checkpoint_as_value_function(tmp_path, labels):
     cur = stages.curriculum(cfg, None, pre, tmp_path / "cur.pt")
     fin = stages.finetune(cfg, cur, tmp_path / "fin.pt")
     ck = torch.load(fin, weights_only=True)
-    assert ck["phase"] == "finetune" and ck["step"] == 20
+    assert ck["phase"] == "finetune" and ck["step"] == 20 and ck["parents"] == [str(cur)]
     assert ck["optimizer"]["param_groups"][0]["lr"] < cfg.finetune.lr  # the decay ran
     vf = load_value_function(fin)
     x = torch.tensor([[1.5, 0.0, 12.0], [0.2, -3.0, 1.0]])
