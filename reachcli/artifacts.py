@@ -23,7 +23,7 @@ import numpy as np
 from reachcli import __version__
 from reachcli.errors import ReachError
 
-JSON_ATTRS = ("state_names", "control_names", "mpc", "config", "parents", "system_description", "extra")
+JSON_ATTRS = ("state_names", "control_names", "mpc", "config", "parents")
 
 
 # ---- atomic writes ----------------------------------------------------------------------------

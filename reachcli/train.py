@@ -27,7 +27,6 @@ from reachcli.model import ModelConfig, ValueNetwork
 from reachcli.progress import bar
 from systems.base import System
 
-PHASES = ("pretrain", "curriculum", "finetune")
 FORMAT = 1
 
 
@@ -150,6 +149,8 @@ def load_checkpoint(path: str | Path) -> dict:
         raise ReachError(f"{path}: not a readable checkpoint ({type(e).__name__}: {why})") from e
     if not isinstance(ck, dict) or ck.get("kind") != "checkpoint":
         raise ReachError(f"{path}: not a reach checkpoint")
+    if ck.get("format") != FORMAT:
+        raise ReachError(f"{path}: checkpoint format {ck.get('format')} (this version reads {FORMAT})")
     return ck
 
 

@@ -150,3 +150,21 @@ def test_finetune_and_checkpoint_as_value_function(tmp_path, labels):
     assert vf.safe_control(torch.zeros(2), x).shape == (2, 1)
     with pytest.raises(ReachError, match="cannot start a curriculum"):
         stages.curriculum(cfg, labels, fin, tmp_path / "bad.pt")
+
+
+def test_bad_checkpoints_are_named(tmp_path, labels):
+    cfg = smoke("pretrain.steps=5")
+    good = stages.pretrain(cfg, labels, tmp_path / "p.pt")
+    trunc = tmp_path / "trunc.pt"
+    trunc.write_bytes(good.read_bytes()[:500])
+    with pytest.raises(ReachError, match="trunc.pt: not a readable checkpoint"):
+        train.load_checkpoint(trunc)
+    with pytest.raises(ReachError, match="no such checkpoint"):
+        train.load_checkpoint(tmp_path / "none.pt")
+    torch.save({"kind": "something"}, tmp_path / "other.pt")
+    with pytest.raises(ReachError, match="not a reach checkpoint"):
+        train.load_checkpoint(tmp_path / "other.pt")
+    # a partial checkpoint from another config is not silently resumed
+    (tmp_path / "q.pt.partial").write_bytes(good.read_bytes())
+    with pytest.raises(ReachError, match="another config; delete it"):
+        stages.pretrain(smoke("pretrain.steps=9"), labels, tmp_path / "q.pt")
