@@ -1,6 +1,7 @@
 # reach: one target per case study; every stage is a file target under artifacts/<case>/<profile>/.
 PROFILE ?= cpu
 DEVICE ?= cpu
+SEED ?=
 PYTHON ?= python3
 VENV := .venv
 REACH := $(VENV)/bin/reach
@@ -30,41 +31,45 @@ test: $(STAMP)
 # ---- drone2d -------------------------------------------------------------------------------
 # Pattern rules: the profile is the directory name, so `make artifacts/drone2d/smoke/boot.h5` works
 # whatever PROFILE says. The venv is an order-only prerequisite: reinstalling redoes no stage.
-D2 := artifacts/drone2d/$(PROFILE)
+# A folder named <profile>-seed<N> runs that profile with --seed N (make drone2d SEED=1).
+D2 := artifacts/drone2d/$(PROFILE)$(if $(SEED),-seed$(SEED))
+PROF = $(firstword $(subst -seed, ,$*))
+RUN = --config pipelines/drone2d.yaml --profile $(PROF) --device $(DEVICE) \
+  $(if $(word 2,$(subst -seed, ,$*)),--seed $(word 2,$(subst -seed, ,$*)))
 
 drone2d: $(D2)/verify.json $(D2)/plots/training.png
 	@$(REACH) summary $(D2)
 
 artifacts/drone2d/%/mpc.h5: pipelines/drone2d.yaml | $(STAMP)
-	$(REACH) gen-mpc --config $< --profile $* --device $(DEVICE) --out $@
+	$(REACH) gen-mpc $(RUN) --out $@
 
 artifacts/drone2d/%/boot.h5: artifacts/drone2d/%/mpc.h5 pipelines/drone2d.yaml | $(STAMP)
-	$(REACH) bootstrap --config pipelines/drone2d.yaml --profile $* --device $(DEVICE) --input $< --out $@
+	$(REACH) bootstrap $(RUN) --input $< --out $@
 
 artifacts/drone2d/%/pretrain.pt: artifacts/drone2d/%/boot.h5 pipelines/drone2d.yaml | $(STAMP)
-	$(REACH) pretrain --config pipelines/drone2d.yaml --profile $* --device $(DEVICE) --input $< --out $@
+	$(REACH) pretrain $(RUN) --input $< --out $@
 
 artifacts/drone2d/%/curriculum.pt: artifacts/drone2d/%/pretrain.pt artifacts/drone2d/%/boot.h5 | $(STAMP)
-	$(REACH) curriculum --config pipelines/drone2d.yaml --profile $* --device $(DEVICE) --checkpoint $< \
+	$(REACH) curriculum $(RUN) --checkpoint $< \
 	  --input artifacts/drone2d/$*/boot.h5 --out $@
 
 artifacts/drone2d/%/finetune.pt: artifacts/drone2d/%/curriculum.pt | $(STAMP)
-	$(REACH) finetune --config pipelines/drone2d.yaml --profile $* --device $(DEVICE) --checkpoint $< --out $@
+	$(REACH) finetune $(RUN) --checkpoint $< --out $@
 
 artifacts/drone2d/%/groundtruth.h5: pipelines/drone2d.yaml | $(STAMP)
-	$(REACH) ground-truth --config $< --profile $* --device $(DEVICE) --out $@
+	$(REACH) ground-truth $(RUN) --out $@
 
 artifacts/drone2d/%/verify.json: artifacts/drone2d/%/finetune.pt artifacts/drone2d/%/groundtruth.h5 | $(STAMP)
-	$(REACH) verify --config pipelines/drone2d.yaml --profile $* --device $(DEVICE) --checkpoint $< \
+	$(REACH) verify $(RUN) --checkpoint $< \
 	  --ground-truth artifacts/drone2d/$*/groundtruth.h5 --out $@
 
 artifacts/drone2d/%/plots/training.png: artifacts/drone2d/%/verify.json | $(STAMP)
-	$(REACH) plot --config pipelines/drone2d.yaml --profile $* --device $(DEVICE) \
+	$(REACH) plot $(RUN) \
 	  --checkpoint artifacts/drone2d/$*/finetune.pt --verify $< --ground-truth artifacts/drone2d/$*/groundtruth.h5 \
 	  --labels artifacts/drone2d/$*/boot.h5 --x z --y vz --fix K=12 --out artifacts/drone2d/$*/plots
 
 drone2d-ablation: $(D2)/boot.h5 $(D2)/groundtruth.h5
-	$(VENV)/bin/python benchmarks/ablation.py --profile $(PROFILE)
+	$(VENV)/bin/python benchmarks/ablation.py --profile $(PROFILE) $(if $(SEED),--seed $(SEED))
 
 # ---- case studies of later issues ----------------------------------------------------------
 quadrotor f1tenth pubsub:

@@ -121,6 +121,7 @@ profiles:
       steps: 5400
     finetune:
       steps: 1350
+      lr: 1.0e-5          # 1,350 steps instead of 10K: at 1e-6 the unbiased policy labels barely move V
     verify:
       dt: 0.01
       integrator: rk4
