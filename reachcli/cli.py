@@ -236,8 +236,10 @@ def format_report(r: dict) -> str:
         else:
             rows.append((f"round {rd['round']}", f"delta {rd['delta']:.4g}: {rd['violations']} violations / "
                                                 f"{rd['samples']:,} rollouts"))
-    if r.get("recheck"):
-        rows.append(("re-check", f"{r['recheck']['violations']} violations / {r['recheck']['samples']:,}"))
+    rc = r.get("recheck")
+    if rc and rc.get("violations") is not None:
+        rows.append(("re-check", f"{rc['violations']} violations / {rc['samples']:,} fresh rollouts: "
+                                 f"eps <= {rc['epsilon_bound']:.2e} at confidence 1 - beta"))
     gt = r.get("ground_truth")
     if gt:
         rows += [("MSE vs truth", f"{gt['mse']:.4f}"), ("true safe volume", f"{100 * gt['true_volume']:.2f}%"),

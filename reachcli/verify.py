@@ -158,7 +158,14 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
             recheck = {"samples": n, "drawn": drawn, "violations": nv, "seconds": time.perf_counter() - t0,
                        "epsilon_bound": epsilon_bound(nv, n, cfg.beta)}
             log(f"re-check: delta {delta:.4g}, {nv} violations among {n:,} fresh rollouts")
-    holds = (empty or (converged and (recheck is None or recheck.get("violations") == 0)))
+    # The guarantee: with confidence 1 - beta, P(violation | S_delta) <= eps. The fresh re-check
+    # samples bound it directly (Clopper-Pearson); without a re-check, the zero-violation round does.
+    if empty:
+        holds = True
+    elif recheck is not None and recheck.get("violations") is not None:
+        holds = recheck["epsilon_bound"] <= cfg.epsilon
+    else:
+        holds = converged
     return {"delta": delta, "rounds": rounds, "scenario_samples": n, "recheck": recheck, "empty": empty,
             "converged": converged, "guarantee_holds": bool(holds)}
 
