@@ -186,6 +186,14 @@ def check_system(path, attrs: dict, system) -> None:
         raise ReachError(f"{path}: horizon {horizon} differs from the system's T = {system.horizon}")
 
 
+def concat_padded(arrays: list[np.ndarray]) -> np.ndarray:
+    """Concatenate along axis 0; trajectories ``[M, H, k]`` are NaN-padded to the longest horizon first."""
+    if arrays and arrays[0].ndim == 3:
+        h = max(a.shape[1] for a in arrays)
+        arrays = [np.pad(a, ((0, 0), (0, h - a.shape[1]), (0, 0)), constant_values=np.nan) for a in arrays]
+    return np.concatenate(arrays)
+
+
 def merge_labels(paths: list[str | Path]) -> LabelSet:
     """Join the shards ``i/n`` of one gen-mpc run, in shard order: the result equals the unsharded run."""
     if not paths:
@@ -222,10 +230,7 @@ def merge_labels(paths: list[str | Path]) -> LabelSet:
         arrs = [getattr(s, name) for _, _, _, s in shards]
         if arrs[0] is None:
             return None
-        if arrs[0].ndim == 3:  # trajectories: pad to the longest horizon with NaN
-            h = max(a.shape[1] for a in arrs)
-            arrs = [np.pad(a, ((0, 0), (0, h - a.shape[1]), (0, 0)), constant_values=np.nan) for a in arrs]
-        return np.concatenate(arrs)
+        return concat_padded(arrs)
 
     attrs = {k: v for k, v in ref.items() if k not in ("shard", "num_labels", "num_states", "created")}
     attrs["num_states"] = int(sum(int(s.attrs.get("num_states", 0)) for _, _, _, s in shards))

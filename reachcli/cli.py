@@ -14,7 +14,7 @@ from typing import Annotated
 import typer
 
 from reachcli import stages
-from reachcli.artifacts import describe_file, merge_labels, write_labels
+from reachcli.artifacts import describe_file, merge_labels, read_attrs, write_labels
 from reachcli.config import Config, load_config
 from reachcli.errors import ReachError
 
@@ -69,8 +69,6 @@ def gen_mpc_cmd(
     sh = stages.parse_shard(shard)
     name = f"mpc.shard{sh[0]}of{sh[1]}.h5" if sh else "mpc.h5"
     path = stages.gen_mpc(cfg, _default(config, cfg, profile, name, out), sh)
-    from reachcli.artifacts import read_attrs
-
     a = read_attrs(path)
     rate = a["num_states"] / max(a["seconds"], 1e-9)
     _done(path, f"{a['num_labels']} labels from {a['num_states']} states in {a['seconds']:.2f} s "
@@ -86,8 +84,6 @@ def bootstrap_cmd(
     cfg = _config(system, config, profile, set_, seed, device)
     src = _default(config, cfg, profile, "mpc.h5", input)
     path = stages.bootstrap(cfg, src, _default(config, cfg, profile, "boot.h5", out))
-    from reachcli.artifacts import read_attrs
-
     a = read_attrs(path)
     _done(path, f"{a['num_labels']} labels bootstrapped from {a['num_states']} trajectories of {src}")
 
@@ -100,8 +96,6 @@ def ground_truth_cmd(
     """Grid solution of the HJB-VI (WENO5, Lax-Friedrichs, TVD-RK3) for systems of up to 4 dimensions."""
     cfg = _config(system, config, profile, set_, seed, device)
     path = stages.ground_truth(cfg, _default(config, cfg, profile, "groundtruth.h5", out))
-    from reachcli.artifacts import read_attrs
-
     s = read_attrs(path)["solver"]
     _done(path, f"grid {'x'.join(map(str, s['grid_shape']))}, {s['steps']} steps in {s['seconds']:.1f} s")
 
@@ -183,7 +177,6 @@ def plot_cmd(
 @app.command("summary")
 def summary_cmd(folder: Annotated[Path, typer.Argument(help="A case's artifact folder, e.g. artifacts/drone2d/cpu.")]):
     """The table a pipeline ends with: volumes, delta, MSE, FP rate, true safe volume, time per stage."""
-    from reachcli.artifacts import read_attrs
     from reachcli.train import load_checkpoint
 
     if not folder.is_dir():
@@ -305,8 +298,6 @@ def refine_cmd(
     if checkpoint is None:
         raise ReachError("refine: give the learned value function with --checkpoint")
     path = stages.refine(cfg, checkpoint, _default(config, cfg, profile, "refine.h5", out), time_)
-    from reachcli.artifacts import read_attrs
-
     a = read_attrs(path)
     _done(path, f"{a['num_labels']} labels (refinement {a['refinement']}, window from t = {a['t_switch']:.3f})")
 

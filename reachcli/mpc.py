@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from reachcli.artifacts import concat_padded
 from reachcli.config import MPCConfig
 from reachcli.errors import ReachError
 from systems.base import System
@@ -110,7 +111,7 @@ def rollout_trajectory(
     x = x0
     for h in range(h_max):
         u = controls[:, h, :]
-        if policy is not None:
+        if policy is not None and bool((switch <= h).any()):  # no policy query before any state switches
             t = t0 + h * dt
             u = torch.where((switch <= h).unsqueeze(-1), policy(t, clip_to_box(system, x)), u)
         u = system.clamp_control(x, u)
@@ -400,21 +401,9 @@ def generate(
             out["traj_u"].append(res.traj_u.cpu().numpy())
             if on_progress is not None:
                 on_progress(int(res.t0.shape[0]))
-    h = max((a.shape[1] for a in out["traj_u"]), default=0)
-    pad = {
-        "traj_x": [np.pad(a, ((0, 0), (0, h + 1 - a.shape[1]), (0, 0)), constant_values=np.nan)
-                   for a in out["traj_x"]],
-        "traj_u": [np.pad(a, ((0, 0), (0, h - a.shape[1]), (0, 0)), constant_values=np.nan)
-                   for a in out["traj_u"]],
-    }
     n, m = system.state_dim, system.control_dim
-    result = {
-        "t": np.concatenate(out["t"]) if out["t"] else np.zeros(0, np.float32),
-        "x": np.concatenate(out["x"]) if out["x"] else np.zeros((0, n), np.float32),
-        "v": np.concatenate(out["v"]) if out["v"] else np.zeros(0, np.float32),
-        "traj_x": np.concatenate(pad["traj_x"]) if out["x"] else np.zeros((0, 1, n), np.float32),
-        "traj_u": np.concatenate(pad["traj_u"]) if out["x"] else np.zeros((0, 0, m), np.float32),
-    }
+    empty = {"t": (0,), "x": (0, n), "v": (0,), "traj_x": (0, 1, n), "traj_u": (0, 0, m)}
+    result = {k: concat_padded(v) if v else np.zeros(empty[k], np.float32) for k, v in out.items()}
     result["traj_t0"] = result["t"].copy()
     result["seconds"] = np.float64(time.perf_counter() - start)
     return result
