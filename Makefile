@@ -11,7 +11,7 @@ STAMP := $(VENV)/.installed
 .SECONDARY:
 
 help:
-	@echo "make install | test | drone2d | quadrotor | f1tenth | pubsub  (PROFILE=$(PROFILE) DEVICE=$(DEVICE))"
+	@echo "make install | test | drone2d | drone2d-ablation | quadrotor | pubsub | f1tenth  (PROFILE=$(PROFILE) DEVICE=$(DEVICE))"
 
 install: $(STAMP)
 
@@ -28,51 +28,61 @@ test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/pytest
 
-# ---- drone2d -------------------------------------------------------------------------------
-# Pattern rules: the profile is the directory name, so `make artifacts/drone2d/smoke/boot.h5` works
-# whatever PROFILE says. The venv is an order-only prerequisite: reinstalling redoes no stage.
-# A folder named <profile>-seed<N> runs that profile with --seed N (make drone2d SEED=1).
-D2 := artifacts/drone2d/$(PROFILE)$(if $(SEED),-seed$(SEED))
-PROF = $(firstword $(subst -seed, ,$*))
-RUN = --config pipelines/drone2d.yaml --profile $(PROF) --device $(DEVICE) \
-  $(if $(word 2,$(subst -seed, ,$*)),--seed $(word 2,$(subst -seed, ,$*)))
+# ---- the case studies --------------------------------------------------------------------------
+# Pattern rules over artifacts/<case>/<profile>/: the case names pipelines/<case>.yaml and the
+# profile is the folder's name, so `make artifacts/pubsub/smoke/boot.h5` works whatever PROFILE says.
+# A folder named <profile>-seed<N> runs that profile with --seed N (make drone2d SEED=1). The venv
+# is an order-only prerequisite: reinstalling redoes no stage.
+.SECONDEXPANSION:
+CASES := drone2d quadrotor pubsub
+GT_CASES := drone2d pubsub# cases with a ground truth (grid or decomposition); the quadrotor has none
+DIR = artifacts/$(1)/$(PROFILE)$(if $(SEED),-seed$(SEED))
+D2 := $(call DIR,drone2d)
+CASE = $(firstword $(subst /, ,$*))
+PD = $(word 2,$(subst /, ,$*))
+PROF = $(firstword $(subst -seed, ,$(PD)))
+YAML = pipelines/$$(firstword $$(subst /, ,$$*)).yaml
+RUN = --config pipelines/$(CASE).yaml --profile $(PROF) --device $(DEVICE) \
+  $(if $(word 2,$(subst -seed, ,$(PD))),--seed $(word 2,$(subst -seed, ,$(PD))))
+HAS_GT = $$(if $$(filter $$(firstword $$(subst /, ,$$*)),$(GT_CASES)),artifacts/$$*/groundtruth.h5)
+GT_ARG = $(if $(filter $(CASE),$(GT_CASES)),--ground-truth artifacts/$*/groundtruth.h5)
+PLOT_drone2d = --labels artifacts/$*/boot.h5 --x z --y vz --fix K=12
+PLOT_quadrotor = --x px --y py --slice all --rollouts 16
+PLOT_pubsub = --x x0 --y x1 --slice all
 
-drone2d: $(D2)/verify.json $(D2)/plots/training.png
-	@$(REACH) summary $(D2)
+$(CASES): %: $$(call DIR,%)/verify.json $$(call DIR,%)/plots/training.png
+	@$(REACH) summary $(call DIR,$@)
 
-artifacts/drone2d/%/mpc.h5: pipelines/drone2d.yaml | $(STAMP)
+artifacts/%/mpc.h5: $(YAML) | $(STAMP)
 	$(REACH) gen-mpc $(RUN) --out $@
 
-artifacts/drone2d/%/boot.h5: artifacts/drone2d/%/mpc.h5 pipelines/drone2d.yaml | $(STAMP)
+artifacts/%/boot.h5: artifacts/%/mpc.h5 $(YAML) | $(STAMP)
 	$(REACH) bootstrap $(RUN) --input $< --out $@
 
-artifacts/drone2d/%/pretrain.pt: artifacts/drone2d/%/boot.h5 pipelines/drone2d.yaml | $(STAMP)
+artifacts/%/pretrain.pt: artifacts/%/boot.h5 $(YAML) | $(STAMP)
 	$(REACH) pretrain $(RUN) --input $< --out $@
 
-artifacts/drone2d/%/curriculum.pt: artifacts/drone2d/%/pretrain.pt artifacts/drone2d/%/boot.h5 | $(STAMP)
-	$(REACH) curriculum $(RUN) --checkpoint $< \
-	  --input artifacts/drone2d/$*/boot.h5 --out $@
+artifacts/%/curriculum.pt: artifacts/%/pretrain.pt artifacts/%/boot.h5 | $(STAMP)
+	$(REACH) curriculum $(RUN) --checkpoint $< --input artifacts/$*/boot.h5 --out $@
 
-artifacts/drone2d/%/finetune.pt: artifacts/drone2d/%/curriculum.pt | $(STAMP)
+artifacts/%/finetune.pt: artifacts/%/curriculum.pt | $(STAMP)
 	$(REACH) finetune $(RUN) --checkpoint $< --out $@
 
-artifacts/drone2d/%/groundtruth.h5: pipelines/drone2d.yaml | $(STAMP)
+artifacts/%/groundtruth.h5: $(YAML) | $(STAMP)
 	$(REACH) ground-truth $(RUN) --out $@
 
-artifacts/drone2d/%/verify.json: artifacts/drone2d/%/finetune.pt artifacts/drone2d/%/groundtruth.h5 | $(STAMP)
-	$(REACH) verify $(RUN) --checkpoint $< \
-	  --ground-truth artifacts/drone2d/$*/groundtruth.h5 --out $@
+artifacts/%/verify.json: artifacts/%/finetune.pt $(HAS_GT) | $(STAMP)
+	$(REACH) verify $(RUN) --checkpoint $< $(GT_ARG) --out $@
 
-artifacts/drone2d/%/plots/training.png: artifacts/drone2d/%/verify.json | $(STAMP)
-	$(REACH) plot $(RUN) \
-	  --checkpoint artifacts/drone2d/$*/finetune.pt --verify $< --ground-truth artifacts/drone2d/$*/groundtruth.h5 \
-	  --labels artifacts/drone2d/$*/boot.h5 --x z --y vz --fix K=12 --out artifacts/drone2d/$*/plots
+artifacts/%/plots/training.png: artifacts/%/verify.json | $(STAMP)
+	$(REACH) plot $(RUN) --checkpoint artifacts/$*/finetune.pt --verify $< $(GT_ARG) \
+	  $(PLOT_$(CASE)) --out artifacts/$*/plots
 
 drone2d-ablation: $(D2)/boot.h5 $(D2)/groundtruth.h5
 	$(VENV)/bin/python benchmarks/ablation.py --profile $(PROFILE) $(if $(SEED),--seed $(SEED))
 
 # ---- case studies of later issues ----------------------------------------------------------
-quadrotor f1tenth pubsub:
+f1tenth:
 	@echo "make $@: this case study is not built yet (see the open issues)"; exit 2
 
 clean-artifacts:

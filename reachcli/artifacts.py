@@ -263,7 +263,7 @@ def read_groundtruth(path: str | Path) -> tuple[list[np.ndarray], np.ndarray, np
         attrs = _decode_attrs(f.attrs)
         if attrs.get("kind") != "groundtruth":
             raise ReachError(f"{path}: not a ground-truth file (kind={attrs.get('kind')!r})")
-        d = len(attrs.get("state_names") or [])
+        d = len(attrs.get("grid_state_names") or attrs.get("state_names") or [])
         axes = [f[f"axis_{i}"][()] for i in range(d)]
         times, values = f["times"][()], f["values"][()]
     if values.shape != (len(times), *(len(a) for a in axes)):

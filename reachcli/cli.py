@@ -129,11 +129,16 @@ def plot_cmd(
     labels: Annotated[Path | None, typer.Option("--labels", help="Label set: its points near the slice.")] = None,
     x: Annotated[str | None, typer.Option("--x", help="State on the horizontal axis.")] = None,
     y: Annotated[str | None, typer.Option("--y", help="State on the vertical axis.")] = None,
-    fix: Annotated[list[str] | None, typer.Option("--fix", help="Fixed state: --fix K=12 (repeatable).")] = None,
+    fix: Annotated[list[str] | None, typer.Option(
+        "--fix", help="Set a state: --fix K=12, or tie it: --fix x2..x39=x1 (repeatable).")] = None,
+    slice_: Annotated[list[str] | None, typer.Option(
+        "--slice", help="A named slice of verify.slices (repeatable; 'all' for every one).")] = None,
+    rollouts: Annotated[int, typer.Option("--rollouts", help="Draw this many safe-policy rollouts.")] = 0,
     time_: Annotated[float, typer.Option("--time", help="Time of the slice (paper clock).")] = 0.0,
 ) -> None:
     """The paper's Fig. 3 style: a value slice with learned, verified and true contours; training curves."""
     from reachcli import plots
+    from reachcli import slices as sl
     from reachcli.artifacts import read_labels
     from reachcli.valuefn import load_value_function
 
@@ -147,17 +152,29 @@ def plot_cmd(
     for name in (x, y):
         if name not in sysm.state_names:
             raise ReachError(f"--x/--y {name!r}: {sysm.name}'s states are {list(sysm.state_names)}")
-    fixed: dict[str, float] = {}
+    fixed: dict = {}
     for item in fix or []:
         k, sep, v = item.partition("=")
-        if not sep or k not in sysm.state_names:
-            raise ReachError(f"--fix {item!r}: expected NAME=VALUE with NAME one of {list(sysm.state_names)}")
+        if not sep:
+            raise ReachError(f"--fix {item!r}: expected NAME=VALUE (or NAME=OTHER_STATE)")
         try:
             fixed[k] = float(v)
         except ValueError:
-            raise ReachError(f"--fix {item!r}: {v!r} is not a number") from None
-    if not fixed and cfg.verify.slices:
-        fixed = {k: float(v) for k, v in next(iter(cfg.verify.slices.values())).items()}
+            fixed[k] = v
+    sl.resolve(sysm, fixed, "--fix")
+    named = cfg.verify.slices
+    chosen = list(named) if slice_ == ["all"] else list(slice_ or [])
+    for name in chosen:
+        if name not in named:
+            raise ReachError(f"--slice {name!r}: the config's verify.slices are {list(named)}")
+    jobs = [(name, {**named[name], **fixed}) for name in chosen]
+    if not jobs:
+        if not fixed and named:
+            first = next(iter(named))
+            jobs = [(first, dict(named[first]))]
+        else:
+            jobs = [("_".join(f"{k}{v:g}" if not isinstance(v, str) else f"{k}-{v}" for k, v in fixed.items()),
+                     fixed)]
     delta = None
     if verify_json is not None:
         try:
@@ -166,11 +183,14 @@ def plot_cmd(
             raise ReachError(f"{verify_json}: not a verify.json ({e})") from e
     truth = load_value_function(ground_truth) if ground_truth is not None else None
     lab = read_labels(labels, sysm) if labels is not None else None
-    tag = "_".join([x, y, *[f"{k}{v:g}" for k, v in fixed.items()]])
-    p1 = plots.plot_slice(sysm, vf, folder / f"slice_{tag}.png", x, y, fixed, delta, truth, lab, t=time_)
+    for name, spec in jobs:
+        tag = "_".join(filter(None, [x, y, "".join(c if c.isalnum() or c in "-." else "_" for c in name.replace("=", ""))]))
+        path = plots.plot_slice(sysm, vf, folder / f"slice_{tag}.png", x, y, spec, delta, truth, lab, t=time_,
+                                rollouts=rollouts, title=f"{sysm.name}: V at t = {time_:g}, slice {name}"
+                                if name and len(spec) > 4 else "")
+        _done(path, "value slice")
     logs = [model.with_name(f"{phase}.metrics.jsonl") for phase in ("pretrain", "curriculum", "finetune")]
     p2 = plots.plot_training(logs, folder / "training.png")
-    _done(p1, "value slice")
     _done(p2, "training curves")
 
 

@@ -70,6 +70,7 @@ class GroundTruthConfig:
     dtype: str = "float32"  # float32 | float64
     store: str = "box"  # box: keep V only on the grid points covering the box of interest | full
     compile: bool = True  # torch.compile the solver step (about 10x faster on a CPU; eager on failure)
+    method: str = "auto"  # auto: decomposition where the system has one, else grid | grid | decomposition
 
 
 @dataclass

@@ -15,7 +15,9 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
+from reachcli import slices  # noqa: E402
 from reachcli.artifacts import atomic_path  # noqa: E402
+from reachcli.mpc import step  # noqa: E402
 from systems.base import System  # noqa: E402
 
 UNITS = {"z": "m", "vz": "m/s", "K": "", "x": "m", "y": "m", "px": "m", "py": "m", "pz": "m", "vx": "m/s",
@@ -27,41 +29,80 @@ def _label(name: str) -> str:
     return f"{name} [{unit}]" if unit else name
 
 
-def slice_grid(system: System, xdim: int, ydim: int, fixed: dict[str, float], n: int = 201) -> tuple:
-    """States on an n x n grid over two dimensions of the box; the others at ``fixed`` (default: mid-box)."""
+def slice_grid(system: System, xdim: int, ydim: int, spec: dict, n: int = 201) -> tuple:
+    """States on an n x n grid over two dimensions of the box; the others mid-box or as the slice sets them."""
     sb = system.state_bounds.numpy()
     xs = np.linspace(sb[xdim, 0], sb[xdim, 1], n)
     ys = np.linspace(sb[ydim, 0], sb[ydim, 1], n)
-    base = sb.mean(1)
-    for name, value in fixed.items():
-        base[system.state_names.index(name)] = value
     X, Y = np.meshgrid(xs, ys, indexing="xy")
-    states = np.tile(base, (n * n, 1))
+    states = np.tile(sb.mean(1), (n * n, 1))
     states[:, xdim], states[:, ydim] = X.ravel(), Y.ravel()
-    return xs, ys, torch.as_tensor(states, dtype=torch.float32)
+    states = slices.apply(system, torch.as_tensor(states, dtype=torch.float32), spec, keep=(xdim, ydim))
+    return xs, ys, states
 
 
-def plot_slice(system: System, vf, out: str | Path, xdim: str, ydim: str, fixed: dict[str, float],
-               delta: float | None = None, truth=None, labels=None, title: str = "", t: float = 0.0) -> Path:
-    """Heat map of V(x, t) with the learned BRT boundary (dashed), the verified set (solid) and the truth."""
+def policy_rollouts(system: System, vf, x0: torch.Tensor, t0: float, dt: float, integrator: str = "rk4") -> tuple:
+    """States ``[steps + 1, K, n]`` of the learned safe policy from ``x0`` over [t0, T], and min l so far."""
+    steps = max(1, int(round((float(system.horizon) - t0) / dt)))
+    x, t = x0.clone(), t0
+    path, cost = [x], system.boundary(x)
+    for _ in range(steps):
+        u = system.clamp_control(x, vf.safe_control(torch.full((x.shape[0],), t), x).to(x))
+        x = step(system, x, u, dt, integrator)
+        t += dt
+        path.append(x)
+        cost = torch.minimum(cost, system.boundary(x))
+    return torch.stack(path).detach().cpu().numpy(), cost.detach().cpu().numpy()
+
+
+def plot_slice(system: System, vf, out: str | Path, xdim: str, ydim: str, spec: dict,
+               delta: float | None = None, truth=None, labels=None, title: str = "", t: float = 0.0,
+               rollouts: int = 0, rollout_dt: float = 0.01) -> Path:
+    """Heat map of V(x, t) with the learned BRT boundary (dashed), the verified set (solid) and the truth.
+
+    ``rollouts`` > 0 draws that many trajectories of the learned safe policy, started on the slice
+    inside the verified set (the learned set without a delta), projected onto the two axes.
+    """
     i, j = system.state_names.index(xdim), system.state_names.index(ydim)
-    xs, ys, states = slice_grid(system, i, j, fixed)
+    xs, ys, states = slice_grid(system, i, j, spec)
     tt = torch.full((states.shape[0],), t)
     v = vf.value(tt, states).detach().cpu().numpy().reshape(len(ys), len(xs))
     fig, ax = plt.subplots(figsize=(6.4, 5.0), constrained_layout=True)
     lim = max(abs(float(np.nanmin(v))), abs(float(np.nanmax(v))), 1e-6)
-    im = ax.pcolormesh(xs, ys, v, cmap="RdBu", vmin=-lim, vmax=lim, shading="auto")
+    cmap = "RdBu" if system.mode == "avoid" else "RdBu_r"
+    im = ax.pcolormesh(xs, ys, v, cmap=cmap, vmin=-lim, vmax=lim, shading="auto")
     fig.colorbar(im, ax=ax, label=f"learned V(x, t={t:g})")
+    kind = "BRT" if system.mode == "avoid" else "BRS"
     handles = []
-    ax.contour(xs, ys, v, levels=[0.0], colors="k", linestyles="--", linewidths=1.5)
-    handles.append(Line2D([], [], color="k", ls="--", label="learned BRT boundary (V = 0)"))
-    if delta is not None and math.isfinite(delta) and np.nanmin(v) < delta < np.nanmax(v):
+    if np.nanmin(v) < 0 < np.nanmax(v):
+        ax.contour(xs, ys, v, levels=[0.0], colors="k", linestyles="--", linewidths=1.5)
+    handles.append(Line2D([], [], color="k", ls="--", label=f"learned {kind} boundary (V = 0)"))
+    verified = "verified safe set" if system.mode == "avoid" else "verified reachable set"
+    has_delta = delta is not None and math.isfinite(delta)
+    if has_delta and np.nanmin(v) < delta < np.nanmax(v):
         ax.contour(xs, ys, v, levels=[delta], colors="k", linestyles="-", linewidths=2.0)
-        handles.append(Line2D([], [], color="k", ls="-", lw=2, label=f"verified safe set (V = delta = {delta:.3g})"))
+        handles.append(Line2D([], [], color="k", ls="-", lw=2, label=f"{verified} (V = delta = {delta:.3g})"))
     if truth is not None:
         g = truth.value(tt.double(), states.double()).detach().cpu().numpy().reshape(len(ys), len(xs))
-        ax.contour(xs, ys, g, levels=[0.0], colors="gold", linestyles="-", linewidths=2.0)
-        handles.append(Line2D([], [], color="gold", lw=2, label="ground-truth BRT boundary"))
+        if np.nanmin(g) < 0 < np.nanmax(g):
+            ax.contour(xs, ys, g, levels=[0.0], colors="gold", linestyles="-", linewidths=2.0)
+        handles.append(Line2D([], [], color="gold", lw=2, label=f"ground-truth {kind} boundary"))
+    if rollouts > 0:
+        level = delta if has_delta else 0.0
+        inside = (system.sign * (v.ravel() - level)) > 0
+        cand = np.flatnonzero(inside)
+        if cand.size:
+            pick = cand[np.linspace(0, cand.size - 1, min(rollouts, cand.size)).round().astype(int)]
+            path, cost = policy_rollouts(system, vf, states[pick], t, rollout_dt)
+            bad = cost <= 0 if system.mode == "avoid" else cost > 0
+            for k in range(path.shape[1]):
+                ax.plot(path[:, k, i], path[:, k, j], color="crimson" if bad[k] else "seagreen", lw=1.0)
+                ax.plot(path[0, k, i], path[0, k, j], "o", color="k", ms=3)
+            handles.append(Line2D([], [], color="seagreen", lw=1,
+                                  label=f"safe-policy rollouts ({int((~bad).sum())} ok, {int(bad.sum())} violate)"))
+    ax.set_xlim(xs[0], xs[-1])
+    ax.set_ylim(ys[0], ys[-1])
+    fixed = slices.fixed_values(system, spec)
     if labels is not None:
         near = np.ones(len(labels.t), dtype=bool)
         sb = system.state_bounds.numpy()
@@ -70,11 +111,11 @@ def plot_slice(system: System, vf, out: str | Path, xdim: str, ydim: str, fixed:
             width = 0.1 * (sb[k, 1] - sb[k, 0])
             near &= np.abs(labels.x[:, k] - value) <= width
         if near.any():
-            ax.scatter(labels.x[near, i], labels.x[near, j], c=labels.v[near], cmap="RdBu", vmin=-lim, vmax=lim,
+            ax.scatter(labels.x[near, i], labels.x[near, j], c=labels.v[near], cmap=cmap, vmin=-lim, vmax=lim,
                        s=6, edgecolors="0.3", linewidths=0.2)
             handles.append(Line2D([], [], marker="o", ls="", color="0.5", label=f"labels near the slice ({near.sum()})",
                                   markersize=4))
-    fixed_txt = ", ".join(f"{k} = {v:g}" for k, v in fixed.items())
+    fixed_txt = slices.describe(spec) if len(spec) <= 4 else f"{len(spec)} states set"
     ax.set_xlabel(_label(xdim))
     ax.set_ylabel(_label(ydim))
     ax.set_title(title or f"{system.name}: V at t = {t:g}" + (f", {fixed_txt}" if fixed_txt else ""))

@@ -125,32 +125,52 @@ def bootstrap(config: Config, inp: str | Path, out: str | Path) -> Path:
 
 
 def ground_truth(config: Config, out: str | Path) -> Path:
-    """Grid HJB-VI solution for a system of up to 4 dimensions."""
+    """Grid HJB-VI solution (up to 4 dimensions), or the exact solution by decomposition into 2-D pairs."""
+    from reachcli import decomposition as dcp
+
     system = build_system(config)
     device = resolve_device(config.device)
     cfg = config.ground_truth
     if cfg.dtype not in ("float32", "float64"):
         raise ReachError("config key 'ground_truth.dtype' must be float32 or float64")
+    if cfg.store not in ("box", "full"):
+        raise ReachError("config key 'ground_truth.store' must be box or full")
+    if cfg.method not in ("auto", "grid", "decomposition"):
+        raise ReachError("config key 'ground_truth.method' must be auto, grid or decomposition")
+    has_dec = dcp.decomposition_of(system) is not None
+    method = ("decomposition" if has_dec else "grid") if cfg.method == "auto" else cfg.method
+    if method == "grid" and system.state_dim > 4:
+        why = "use ground_truth.method: decomposition" if has_dec else "it has no decomposition either"
+        raise ReachError(f"ground-truth: {system.name} has {system.state_dim} dimensions, the grid solver handles "
+                         f"up to 4, and {why}; there is no grid answer for it")
     dtype = getattr(torch, cfg.dtype)
-    grid = gt.make_grid(system, cfg, device, dtype)
     with bar("ground-truth", float(system.horizon)) as pb:
         def on_step(s: float, steps: int) -> None:
             if steps % 10 == 0:
                 pb.update(round(s, 4), steps=steps, time_to_go=f"{s:.3f}s")
 
-        times, values, stats = gt.solve(system, grid, cfg, on_step)
+        if method == "decomposition":
+            axes, times, values, stats, dec = dcp.solve_pairs(system, cfg, device, dtype, on_step)
+        else:
+            grid = gt.make_grid(system, cfg, device, dtype)
+            times, values, stats = gt.solve(system, grid, cfg, on_step)
+            axes = [a.cpu().numpy().astype(np.float64) for a in grid.axes]
     attrs = {
         **provenance(config, "ground-truth"),
         **system_attrs(system),
         "ground_truth": config.to_dict()["ground_truth"],
         "solver": stats,
         "device": str(device),
+        "method": method,
     }
-    axes = [a.cpu().numpy().astype(np.float64) for a in grid.axes]
-    if cfg.store == "box":
+    if method == "decomposition":
+        sub = dec["subsystem"]
+        attrs.update({"grid_state_names": list(sub.state_names), "pair_system": sub.describe(),
+                      "pairs": [list(p) for p in dec["pairs"]], "combine": dec["combine"]})
+        if cfg.store == "box":
+            axes, values = gt.crop_to_box(sub, axes, values)
+    elif cfg.store == "box":
         axes, values = gt.crop_to_box(system, axes, values)
-    elif cfg.store != "full":
-        raise ReachError("config key 'ground_truth.store' must be box or full")
     return write_groundtruth(out, axes, times, values, attrs)
 
 

@@ -124,8 +124,8 @@ class NetworkValueFunction:
                                            self.gradient(t, x))
 
 
-def load_value_function(path: str | Path, device="cpu") -> GridValueFunction | NetworkValueFunction:
-    """Open any value-function artifact: a ground-truth grid file or a trained checkpoint (.pt)."""
+def load_value_function(path: str | Path, device="cpu"):
+    """Open any value-function artifact: a ground-truth file (grid or decomposition) or a checkpoint (.pt)."""
     path = Path(path)
     if path.suffix == ".pt" or path.name.endswith(".pt.partial"):
         from reachcli.train import build_model, load_checkpoint
@@ -144,4 +144,8 @@ def load_value_function(path: str | Path, device="cpu") -> GridValueFunction | N
         raise ReachError(f"{path}: not a value function (kind={kind!r}; expected a ground-truth file)")
     axes, times, values, attrs = read_groundtruth(path)
     system = get_system(attrs["system"], attrs.get("system_params") or {})
+    if attrs.get("method") == "decomposition":
+        from reachcli.decomposition import DecomposedValueFunction
+
+        return DecomposedValueFunction(system, axes, times, values, attrs, device=device)
     return GridValueFunction(system, axes, times, values, attrs, device=device)

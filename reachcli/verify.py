@@ -16,8 +16,8 @@ import time
 import numpy as np
 import torch
 
+from reachcli import slices
 from reachcli.config import VerifyConfig
-from reachcli.errors import ReachError
 from reachcli.mpc import clip_to_box, step
 from systems.base import System
 
@@ -202,12 +202,8 @@ def conformal(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device,
 
 # ---- against a ground truth ----------------------------------------------------------------------
 def slice_states(system: System, x: torch.Tensor, fixed: dict) -> torch.Tensor:
-    x = x.clone()
-    for name, value in fixed.items():
-        if name not in system.state_names:
-            raise ReachError(f"config key 'verify.slices': {system.name} has no state {name!r}")
-        x[:, system.state_names.index(name)] = float(value)
-    return x
+    """States moved onto a named slice (fixed values and ties, see :mod:`reachcli.slices`)."""
+    return slices.apply(system, x, fixed)
 
 
 def compare(system: System, vf, truth, delta: float, n: int, g: torch.Generator, device,

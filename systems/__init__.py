@@ -6,10 +6,15 @@ import importlib
 
 from systems.base import ControlAffineSystem, System
 from systems.drone2d import Drone2D
+from systems.pubsub import PubSub, PubSubPair
+from systems.quadrotor import Quadrotor
 
-REGISTRY: dict[str, type[System]] = {Drone2D.name: Drone2D}
+REGISTRY: dict[str, type[System]] = {c.name: c for c in (Drone2D, Quadrotor, PubSub, PubSubPair)}
 
-__all__ = ["REGISTRY", "ControlAffineSystem", "Drone2D", "System", "get_system", "system_class"]
+__all__ = [
+    "REGISTRY", "ControlAffineSystem", "Drone2D", "PubSub", "PubSubPair", "Quadrotor", "System", "get_system",
+    "system_class",
+]
 
 
 def system_class(spec: str) -> type[System]:

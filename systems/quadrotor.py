@@ -1,0 +1,220 @@
+"""The paper's 13-D quadrotor (Sec. IV-B, appendix; spec 5.2): a rotor disc avoiding an infinite cylinder.
+
+State (px, py, pz, qw, qx, qy, qz, vx, vy, vz, wx, wy, wz), control (F, ax, ay, az). The unit
+quaternion is renormalised after sampling and after every integration step (``wrap_state``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from systems.base import ControlAffineSystem
+
+TINY = 1e-12
+
+
+def body_z(q: torch.Tensor) -> torch.Tensor:
+    """The body z-axis in the world frame, c = q e3 q*, for quaternions ``[..., 4]`` (w, x, y, z)."""
+    qw, qx, qy, qz = q.unbind(-1)
+    return torch.stack([2 * (qw * qy + qx * qz), 2 * (qy * qz - qw * qx), 1 - 2 * qx**2 - 2 * qy**2], -1)
+
+
+def _safe_sqrt(a: torch.Tensor) -> torch.Tensor:
+    """sqrt with a finite gradient at 0 (0 there), so autograd through l never produces NaN."""
+    pos = a > TINY
+    return torch.where(pos, torch.sqrt(torch.where(pos, a, torch.ones_like(a))), torch.zeros_like(a))
+
+
+def disc_extent_reference(p_xy: torch.Tensor, n: torch.Tensor, arm: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The reference's (rho, w): w = arm |nz| rho / sqrt((p.n)^2 + nz^2 rho^2), without its NaN at rho = 0.
+
+    Where the formula is 0/0 (rho = 0, or a vertical disc edge-on to the axis direction), w = arm, the
+    limit along p.n = 0; at rho = 0 the value of l does not depend on w.
+    """
+    px, py = p_xy.unbind(-1)
+    nx, ny, nz = n.unbind(-1)
+    rho2 = px**2 + py**2
+    rho = _safe_sqrt(rho2)
+    den = (px * nx + py * ny) ** 2 + nz**2 * rho2
+    ok = den > TINY
+    w = arm * nz.abs() * rho / torch.sqrt(torch.where(ok, den, torch.ones_like(den)))
+    return rho, torch.where(ok, w, torch.full_like(w, arm))
+
+
+def disc_axis_distance(p_xy: torch.Tensor, n: torch.Tensor, arm: float, iterations: int = 60) -> torch.Tensor:
+    """Exact horizontal distance from the z axis to a disc (centre p, unit normal n, radius arm); 0 if it crosses.
+
+    The disc projects onto the ground plane as a filled ellipse with semi-axes arm (across n) and
+    arm |nz| (along n's horizontal part); the closest boundary point is found by bisection on the
+    Lagrange multiplier (Eberly), detached, and the distance is re-evaluated at that point so that
+    autograd gives the envelope-theorem gradient.
+    """
+    dtype = p_xy.dtype
+    work = torch.float64 if dtype != torch.float64 and p_xy.device.type == "cpu" else dtype
+    p, nn_ = p_xy.to(work), n.to(work)
+    nx, ny, nz = nn_.unbind(-1)
+    nxy2 = nx**2 + ny**2
+    flat = nxy2 <= TINY
+    nxy = torch.sqrt(torch.where(flat, torch.ones_like(nxy2), nxy2))
+    # ellipse frame: u1 across n (semi-axis a = arm), u2 along n's horizontal part (semi-axis b)
+    u1x = torch.where(flat, torch.ones_like(nx), -ny / nxy)
+    u1y = torch.where(flat, torch.zeros_like(nx), nx / nxy)
+    a = torch.full_like(nz, arm)
+    b = (arm * nz.abs()).clamp_min(1e-9 * arm)
+    q1 = -(p[..., 0] * u1x + p[..., 1] * u1y)  # the axis (origin) in the ellipse frame
+    q2 = -(p[..., 0] * -u1y + p[..., 1] * u1x)
+    inside = (q1 / a) ** 2 + (q2 / b) ** 2 <= 1.0
+    with torch.no_grad():
+        y1, y2 = q1.abs(), q2.abs()
+        lo = torch.zeros_like(y1)
+        hi = torch.sqrt((a * y1) ** 2 + (b * y2) ** 2) + 1e-30
+        for _ in range(iterations):
+            mid = 0.5 * (lo + hi)
+            f = (a * y1 / (mid + a**2)) ** 2 + (b * y2 / (mid + b**2)) ** 2 - 1.0
+            lo, hi = torch.where(f > 0, mid, lo), torch.where(f > 0, hi, mid)
+        t = 0.5 * (lo + hi)
+        c = a * y1 / (t + a**2)  # cos(theta*) and sin(theta*) of the closest point (a c, b s)
+        s = b * y2 / (t + b**2)
+        norm = torch.sqrt(c**2 + s**2).clamp_min(TINY)
+        c, s = c / norm, s / norm
+    d = torch.sqrt((a * c - q1.abs()) ** 2 + (b * s - q2.abs()) ** 2 + 1e-30)
+    return torch.where(inside, torch.zeros_like(d), d).to(dtype)
+
+
+class Quadrotor(ControlAffineSystem):
+    """dp = v, dq = q (x) (0, w) / 2, dv = (C_T / m) F c + (0, 0, Gz), dw = alpha + gyroscopic terms; T = 1 s."""
+
+    name = "quadrotor"
+    state_names = ("px", "py", "pz", "qw", "qx", "qy", "qz", "vx", "vy", "vz", "wx", "wy", "wz")
+    control_names = ("F", "ax", "ay", "az")
+    mode = "avoid"
+    description = "13-D quadrotor (rotor disc) avoiding an infinite vertical cylinder"
+
+    def __init__(
+        self,
+        collision_radius: float = 0.5,
+        arm: float = 0.17,
+        thrust_max: float = 20.0,
+        alpha_max: tuple[float, float, float] = (8.0, 8.0, 4.0),
+        mass: float = 1.0,
+        thrust_coef: float = 1.0,
+        gravity: float = -9.8,
+        horizon: float = 1.0,
+        position_range: float = 3.0,
+        velocity_range: float = 5.0,
+        rate_range: float = 5.0,
+        failure: str = "reference",
+        nominal: str = "reference",
+    ) -> None:
+        if failure not in ("reference", "exact"):
+            raise ValueError(f"quadrotor: failure must be 'reference' or 'exact', got {failure!r}")
+        if nominal not in ("reference", "hover"):
+            raise ValueError(f"quadrotor: nominal must be 'reference' or 'hover', got {nominal!r}")
+        if len(alpha_max) != 3:
+            raise ValueError("quadrotor: alpha_max needs 3 values")
+        self.collision_radius, self.arm = float(collision_radius), float(arm)
+        self.thrust_max, self.alpha_max = float(thrust_max), tuple(float(a) for a in alpha_max)
+        self.mass, self.thrust_coef, self.gravity = float(mass), float(thrust_coef), float(gravity)
+        self.horizon = float(horizon)
+        self.position_range, self.velocity_range, self.rate_range = map(
+            float, (position_range, velocity_range, rate_range))
+        self.failure, self.nominal = failure, nominal
+        super().__init__()
+
+    def params(self) -> dict:
+        return {
+            "collision_radius": self.collision_radius, "arm": self.arm, "thrust_max": self.thrust_max,
+            "alpha_max": list(self.alpha_max), "mass": self.mass, "thrust_coef": self.thrust_coef,
+            "gravity": self.gravity, "horizon": self.horizon, "position_range": self.position_range,
+            "velocity_range": self.velocity_range, "rate_range": self.rate_range, "failure": self.failure,
+            "nominal": self.nominal,
+        }
+
+    @property
+    def state_bounds(self) -> torch.Tensor:
+        p, v, w = self.position_range, self.velocity_range, self.rate_range
+        return torch.tensor([[-p, p]] * 3 + [[-1.0, 1.0]] * 4 + [[-v, v]] * 3 + [[-w, w]] * 3, dtype=torch.float64)
+
+    @property
+    def control_bounds(self) -> torch.Tensor:
+        f, (ax, ay, az) = self.thrust_max, self.alpha_max
+        return torch.tensor([[-f, f], [-ax, ax], [-ay, ay], [-az, az]], dtype=torch.float64)
+
+    def wrap_state(self, x: torch.Tensor) -> torch.Tensor:
+        """Renormalise the quaternion (the reference does it after sampling and every step)."""
+        q = x[..., 3:7]
+        q = q / q.norm(dim=-1, keepdim=True).clamp_min(TINY)
+        return torch.cat([x[..., :3], q, x[..., 7:]], -1)
+
+    # ---- dynamics -------------------------------------------------------------------------
+    def _quat_rate(self, x: torch.Tensor) -> torch.Tensor:
+        qw, qx, qy, qz = x[..., 3:7].unbind(-1)
+        wx, wy, wz = x[..., 10:13].unbind(-1)
+        return 0.5 * torch.stack([-(wx * qx + wy * qy + wz * qz), wx * qw + wz * qy - wy * qz,
+                                  wy * qw - wz * qx + wx * qz, wz * qw + wy * qx - wx * qy], -1)
+
+    def _gyro(self, x: torch.Tensor) -> torch.Tensor:
+        wx, wy, wz = x[..., 10:13].unbind(-1)
+        k = 5.0 / 9.0
+        return torch.stack([-k * wy * wz, k * wx * wz, torch.zeros_like(wz)], -1)
+
+    def open_loop_dynamics(self, x: torch.Tensor) -> torch.Tensor:
+        v = x[..., 7:10]
+        zero = torch.zeros_like(x[..., 0])
+        acc = torch.stack([zero, zero, zero + self.gravity], -1)
+        return torch.cat([v, self._quat_rate(x), acc, self._gyro(x)], -1)
+
+    def control_jacobian(self, x: torch.Tensor) -> torch.Tensor:
+        g = torch.zeros((*x.shape[:-1], 13, 4), dtype=x.dtype, device=x.device)
+        g[..., 7:10, 0] = self.thrust_coef / self.mass * body_z(x[..., 3:7])
+        g[..., 10, 1] = g[..., 11, 2] = g[..., 12, 3] = 1.0
+        return g
+
+    def dynamics(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        c = body_z(x[..., 3:7])
+        acc = self.thrust_coef / self.mass * u[..., :1] * c
+        acc = acc + torch.tensor([0.0, 0.0, self.gravity], dtype=x.dtype, device=x.device)
+        return torch.cat([x[..., 7:10], self._quat_rate(x), acc, self._gyro(x) + u[..., 1:4]], -1)
+
+    def _control_gains(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """G(x)^T p, ``[..., 4]``, without forming G."""
+        pv = (p[..., 7:10] * body_z(x[..., 3:7])).sum(-1, keepdim=True) * (self.thrust_coef / self.mass)
+        return torch.cat([pv, p[..., 10:13]], -1)
+
+    def optimal_control(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        umax = self.control_bounds[:, 1].to(x)
+        return torch.where(self.sign * self._control_gains(x, p) >= 0, umax, -umax)
+
+    def hamiltonian(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """<p, f0> + sign sum_j umax_j |(G^T p)_j| (spec 5.2; the box is symmetric)."""
+        umax = self.control_bounds[:, 1].to(x)
+        return (p * self.open_loop_dynamics(x)).sum(-1) + self.sign * (self._control_gains(x, p).abs() * umax).sum(-1)
+
+    def max_abs_dynamics(self, x: torch.Tensor) -> torch.Tensor:
+        umax = self.control_bounds[:, 1].to(x)
+        f0 = self.open_loop_dynamics(x).abs()
+        thrust = (self.thrust_coef / self.mass * umax[0]) * body_z(x[..., 3:7]).abs()
+        return torch.cat([f0[..., :7], f0[..., 7:10] + thrust, f0[..., 10:] + umax[1:]], -1)
+
+    # ---- failure function -----------------------------------------------------------------
+    def boundary(self, x: torch.Tensor) -> torch.Tensor:
+        """Signed distance from the rotor disc to the cylinder: max(rho - w, 0) - R (reference), or exact."""
+        n = body_z(x[..., 3:7])
+        if self.failure == "exact":
+            return disc_axis_distance(x[..., :2], n, self.arm) - self.collision_radius
+        rho, w = disc_extent_reference(x[..., :2], n, self.arm)
+        return (rho - w).clamp_min(0.0) - self.collision_radius
+
+    # ---- MPC defaults ---------------------------------------------------------------------
+    def mpc_nominal_control(self, x: torch.Tensor) -> torch.Tensor:
+        """The reference's zero thrust (free fall), or hover: F = m |Gz| / C_T, which holds a level quadrotor."""
+        u = torch.zeros((*x.shape[:-1], 4), dtype=x.dtype, device=x.device)
+        if self.nominal == "hover":
+            u[..., 0] = min(self.mass * abs(self.gravity) / self.thrust_coef, self.thrust_max)
+        return u
+
+    def mpc_noise_std(self) -> list[float]:
+        """The reference's eps_var = [20, 8, 8, 4] used as variances."""
+        return [math.sqrt(self.thrust_max), *(math.sqrt(a) for a in self.alpha_max)]

@@ -1,0 +1,84 @@
+"""The quadrotor and pubsub pipelines end to end on their smoke profiles (in process), and the refusals."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from conftest import ROOT
+from test_cli import one_line_error, reach
+
+from reachcli import plots, stages
+from reachcli.artifacts import read_labels
+from reachcli.config import load_config
+from reachcli.errors import ReachError
+from reachcli.valuefn import load_value_function
+
+
+def _pipeline(case: str, tmp_path, ground_truth: bool):
+    cfg = load_config(ROOT / "pipelines" / f"{case}.yaml", "smoke")
+    p = {name: tmp_path / name for name in ("mpc.h5", "boot.h5", "pre.pt", "cur.pt", "fin.pt", "gt.h5", "v.json")}
+    stages.gen_mpc(cfg, p["mpc.h5"])
+    stages.bootstrap(cfg, p["mpc.h5"], p["boot.h5"])
+    stages.pretrain(cfg, p["boot.h5"], p["pre.pt"])
+    stages.curriculum(cfg, p["boot.h5"], p["pre.pt"], p["cur.pt"])
+    stages.finetune(cfg, p["cur.pt"], p["fin.pt"])
+    gt = None
+    if ground_truth:
+        stages.ground_truth(cfg, p["gt.h5"])
+        gt = p["gt.h5"]
+    report = stages.verify(cfg, p["fin.pt"], p["v.json"], None, gt, log=lambda m: None)
+    assert json.loads(p["v.json"].read_text())["method"] == "scenario"
+    return cfg, p, report
+
+
+def test_quadrotor_smoke_pipeline(tmp_path):
+    cfg, p, report = _pipeline("quadrotor", tmp_path, ground_truth=False)
+    system = stages.build_system(cfg)
+    labels = read_labels(p["boot.h5"], system)
+    x = torch.as_tensor(labels.x, dtype=torch.float64)
+    assert np.allclose(x[:, 3:7].norm(dim=-1).numpy(), 1.0, atol=1e-5)  # renormalised along every trajectory
+    assert bool((torch.as_tensor(labels.v) <= system.boundary(x).float() + 1e-5).all())  # avoid: V <= l
+    assert set(report["slices"]) == {"fig4", "level-hover"} and "ground_truth" not in report
+    vf = load_value_function(p["fin.pt"])
+    out = plots.plot_slice(system, vf, tmp_path / "fig4.png", "px", "py", cfg.verify.slices["fig4"],
+                           report["delta"], rollouts=4)
+    assert out.stat().st_size > 10_000
+
+
+def test_pubsub_smoke_pipeline_against_its_exact_ground_truth(tmp_path):
+    cfg, p, report = _pipeline("pubsub", tmp_path, ground_truth=True)
+    system = stages.build_system(cfg)
+    assert system.mode == "reach" and system.state_dim == 40
+    truth = load_value_function(p["gt.h5"])
+    labels = read_labels(p["mpc.h5"], system)
+    keep = labels.t >= 0  # horizons up to 1.1 T reach below t = 0, where the truth stops
+    t, x = (torch.as_tensor(a[keep], dtype=torch.float64) for a in (labels.t, labels.x))
+    # reach: an MPC label is the cost of one concrete control sequence, so it lies above the optimum
+    # (up to Euler's error at dt = 0.034 and the truth's grid error)
+    gap = truth.value(t, x) - torch.as_tensor(labels.v[keep], dtype=torch.float64)
+    assert float(gap.max()) < 0.05
+    gt = report["ground_truth"]
+    assert 0.3 < gt["true_volume"] < 0.5  # V < 0 on 39-40% of the box (1e5 states of the pipeline's truth)
+    assert gt["fp_rate_denominator"] == "states in the verified set"
+    assert set(report["slices"]) == {"symmetric", "others-zero", "others-half"}
+    sym = stages.build_system(cfg)
+    out = plots.plot_slice(sym, load_value_function(p["fin.pt"]), tmp_path / "sym.png", "x0", "x1",
+                           cfg.verify.slices["symmetric"], report["delta"], truth)
+    assert out.stat().st_size > 10_000
+
+
+def test_ground_truth_of_the_quadrotor_is_refused(tmp_path):
+    out = tmp_path / "gt.h5"
+    r = reach("ground-truth", "--config", ROOT / "pipelines" / "quadrotor.yaml", "--profile", "smoke", "--out", out)
+    one_line_error(r, "quadrotor has 13 dimensions", "no grid answer")
+    assert not out.exists()
+
+
+def test_decomposition_is_refused_for_a_system_without_one(tmp_path):
+    cfg = load_config(ROOT / "pipelines" / "drone2d.yaml", "smoke", ["ground_truth.method=decomposition"])
+    with pytest.raises(ReachError, match="drone2d has no decomposition"):
+        stages.ground_truth(cfg, tmp_path / "gt.h5")
+    assert not (tmp_path / "gt.h5").exists()
