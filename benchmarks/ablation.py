@@ -2,7 +2,9 @@
 
 Variants: the full pipeline, without refinement, without pretraining, without finetuning, without
 the time curriculum; each trains from the pipeline's own boot.h5 and is verified against its
-groundtruth.h5 (both made first if missing). Artifacts go to artifacts/drone2d/<profile>/ablation/.
+groundtruth.h5 (both made first if missing). A stage that a variant's overrides cannot change is
+copied from the full variant (e.g. "no finetuning" verifies the full run's curriculum checkpoint).
+Artifacts go to artifacts/drone2d/<profile>/ablation/.
 Run:  make drone2d-ablation   or   .venv/bin/python benchmarks/ablation.py --profile cpu [--variants full ...]
 """
 
@@ -10,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -26,11 +29,33 @@ VARIANTS = {
 }
 
 
+# the config sections each stage's output depends on beyond the labels (a variant whose overrides
+# touch none of them reuses the full pipeline's file: training is deterministic for a seed)
+STAGE_SECTIONS = {"pretrain.pt": ("pretrain.",), "curriculum.pt": ("pretrain.", "curriculum."),
+                  "finetune.pt": ("pretrain.", "curriculum.", "finetune.")}
+
+
+def reuse_from_full(name: str, d: Path, base: Path) -> None:
+    """Copy the full variant's stage files that this variant's overrides cannot change."""
+    full = base / "ablation" / "full"
+    for fname, sections in STAGE_SECTIONS.items():
+        src = full / fname
+        if name == "full" or not src.exists() or (d / fname).exists():
+            continue
+        if any(o.startswith(sections) for o in VARIANTS[name]):
+            continue
+        shutil.copy2(src, d / fname)
+        log = src.with_name(src.stem + ".metrics.jsonl")
+        if log.exists():
+            shutil.copy2(log, d / log.name)
+
+
 def run_variant(name: str, profile: str, base: Path, seed: int) -> dict:
     overrides = VARIANTS[name]
     cfg = load_config(ROOT / "pipelines" / "drone2d.yaml", profile, overrides, seed=seed)
     d = base / "ablation" / name.replace(" ", "_")
     d.mkdir(parents=True, exist_ok=True)
+    reuse_from_full(name, d, base)
     log = d / "log.txt"
     t0 = time.perf_counter()
     boot = base / "boot.h5"

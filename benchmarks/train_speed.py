@@ -1,11 +1,11 @@
-"""Training-step speed: steps/s, peak memory and where a step's time goes (drone2d).
+"""Training-step speed: steps/s, peak memory and where a step's time goes (any case study; drone2d by default).
 
 Cases: the paper's 3 x 512 network at 65K PDE + 10K data points, and the pipeline's cpu profile.
 The breakdown times the parts of one curriculum step separately: the forward pass with the input
 gradient (create_graph), the PDE loss's backward pass, the data loss's forward + backward pass, and
 Adam. Lambda's rule needs the two per-loss gradients, which the step then combines, so it costs no
 third backward pass. Each case runs in a fresh subprocess (its own peak RSS). Run:
-    .venv/bin/python benchmarks/train_speed.py [--steps 5] [--threads 2] [--device cpu]
+    .venv/bin/python benchmarks/train_speed.py [--system drone2d|quadrotor|pubsub] [--steps 5] [--threads 2]
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ def sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def child(case: str, steps: int, threads: int, device: str) -> dict:
+def child(case: str, steps: int, threads: int, device: str, system: str = "drone2d") -> dict:
     import torch
 
     from reachcli import losses, train
@@ -44,7 +44,7 @@ def child(case: str, steps: int, threads: int, device: str) -> dict:
 
     torch.set_num_threads(threads)
     profile = "cpu"
-    cfg = load_config(ROOT / "pipelines" / "drone2d.yaml", profile, CASES[case], device=device)
+    cfg = load_config(ROOT / "pipelines" / f"{system}.yaml", profile, CASES[case], device=device)
     s = build_system(cfg)
     dev = torch.device(device)
     torch.manual_seed(0)
@@ -53,21 +53,22 @@ def child(case: str, steps: int, threads: int, device: str) -> dict:
     g = torch.Generator(device=dev).manual_seed(0)
     n = 20000
     x = s.sample_states(n, torch.Generator().manual_seed(1))
-    lab = LabelSet(t=torch.rand(n).numpy() * 1.2, x=x.numpy(), v=s.boundary(x).numpy())
+    lab = LabelSet(t=torch.rand(n).numpy() * s.horizon, x=x.numpy(), v=s.boundary(x).numpy())
     labels = train.Labels(lab, dev)
     state = train.TrainState(phase="curriculum")
-    train.train_step(model, opt, cfg, state, labels, 0.6, g)  # warm-up
+    mid = 0.5 * s.horizon  # the curriculum half-way: PDE points over [mid - 10%, T]
+    train.train_step(model, opt, cfg, state, labels, mid, g)  # warm-up
     sync(device)
     t0 = time.perf_counter()
     for _ in range(steps):
-        train.train_step(model, opt, cfg, state, labels, 0.6, g)
+        train.train_step(model, opt, cfg, state, labels, mid, g)
     sync(device)
     step_s = (time.perf_counter() - t0) / steps
     # the parts of one step, timed one by one (no micro-batching)
     params = list(model.parameters())
     parts = {"forward + input gradient": 0.0, "PDE backward": 0.0, "data forward + backward": 0.0, "Adam": 0.0}
     for _ in range(max(1, steps // 2)):
-        t_p, x_p = train.sample_pde(s, cfg.train.pde_points, 0.6, 0.1, g, dev)
+        t_p, x_p = train.sample_pde(s, cfg.train.pde_points, mid, 0.1, g, dev)
         a = time.perf_counter()
         v, dvdt, dvdx = model.value_and_grads(t_p, x_p)
         lp = losses.pde_loss(losses.pde_residual(s, x_p, v, dvdt, dvdx))
@@ -76,7 +77,7 @@ def child(case: str, steps: int, threads: int, device: str) -> dict:
         gp = torch.autograd.grad(lp, params)
         sync(device)
         c = time.perf_counter()
-        t_d, x_d, y_d = labels.sample(cfg.train.data_points, 0.6, g)
+        t_d, x_d, y_d = labels.sample(cfg.train.data_points, mid, g)
         gd = torch.autograd.grad(losses.data_loss(model(t_d, x_d), y_d), params)
         sync(device)
         d = time.perf_counter()
@@ -100,18 +101,20 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--cases", nargs="+", default=list(CASES))
+    ap.add_argument("--system", default="drone2d")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
-        print(json.dumps(child(a.child, a.steps, a.threads, a.device)))
+        print(json.dumps(child(a.child, a.steps, a.threads, a.device, a.system)))
         return
     rows = []
     for case in a.cases:
         cmd = [sys.executable, __file__, "--child", case, "--steps", str(a.steps), "--threads", str(a.threads),
-               "--device", a.device]
+               "--device", a.device, "--system", a.system]
         out = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT)
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    print(f"training step (curriculum: PDE + lambda x data, lambda updated), drone2d, {a.threads} threads, {a.device}")
+    print(f"training step (curriculum: PDE + lambda x data, lambda updated), {a.system}, {a.threads} threads, "
+          f"{a.device}")
     print(f"{'case':<40} {'s/step':>7} {'steps/s':>8} {'peak MiB':>9} {'GPU MiB':>8}   breakdown (s)")
     for r in rows:
         br = ", ".join(f"{k} {v:.3f}" for k, v in r["parts"].items())

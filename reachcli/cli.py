@@ -184,7 +184,8 @@ def plot_cmd(
     truth = load_value_function(ground_truth) if ground_truth is not None else None
     lab = read_labels(labels, sysm) if labels is not None else None
     for name, spec in jobs:
-        tag = "_".join(filter(None, [x, y, "".join(c if c.isalnum() or c in "-." else "_" for c in name.replace("=", ""))]))
+        safe = "".join(c if c.isalnum() or c in "-." else "_" for c in name.replace("=", ""))
+        tag = "_".join(filter(None, [x, y, safe]))
         path = plots.plot_slice(sysm, vf, folder / f"slice_{tag}.png", x, y, spec, delta, truth, lab, t=time_,
                                 rollouts=rollouts, title=f"{sysm.name}: V at t = {time_:g}, slice {name}"
                                 if name and len(spec) > 4 else "")
