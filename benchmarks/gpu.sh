@@ -39,3 +39,9 @@ for phase in ("pretrain", "curriculum", "finetune"):
     print(f"{phase:<11} {last['step']:>6} {last['steps_per_s']:>8.2f} {max(r.get('gpu_mib', 0) for r in recs):>13.0f} "
           f"{last['loss']:>10.4g}")
 PYEOF
+
+echo "== quadrotor and pubsub: gen-mpc (one batch at full T, the paper's N, R, dt) and training steps"
+$PY benchmarks/mpc_speed.py --device cuda --system quadrotor --sizes -10000
+$PY benchmarks/train_speed.py --device cuda --system quadrotor --cases "paper 3x512, 65K+10K" --steps 10
+$PY benchmarks/mpc_speed.py --device cuda --system pubsub --sizes -5000
+$PY benchmarks/train_speed.py --device cuda --system pubsub --cases "paper 3x512, 65K+10K" --steps 10

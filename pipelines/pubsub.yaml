@@ -117,8 +117,9 @@ profiles:
   paper: {}
   cpu:
     mpc:
-      num_states: 5000
+      num_states: 2000    # ~30 labels each after bootstrap (a reach trajectory's minimum comes late)
       batch_size: 1000
+      iterations: 10      # R: 39 x 100 x 30 Gaussian draws per state and iteration dominate on a CPU
     model:
       width: 128
     train:

@@ -98,8 +98,9 @@ profiles:
   paper: {}
   cpu:
     mpc:
-      num_states: 6000
+      num_states: 5000    # the paper's smallest |D_MPC| (its Table: 89.8% recovered)
       batch_size: 1000
+      iterations: 10      # R: the Gaussian noise of N x H x m samples is most of gen-mpc's time on a CPU
     model:
       width: 128
     train:

@@ -214,7 +214,8 @@ def summary_cmd(folder: Annotated[Path, typer.Argument(help="A case's artifact f
             a = read_attrs(path)
             sec = float(a.get("seconds") or (a.get("solver") or {}).get("seconds") or 0.0)
             extra = f"{a['num_labels']:,} labels" if "num_labels" in a else \
-                f"grid {'x'.join(map(str, a['solver']['grid_shape']))}"
+                f"grid {'x'.join(map(str, a['solver']['grid_shape']))}" + \
+                (f" per pair, {len(a['pairs'])} pairs" if a.get("method") == "decomposition" else "")
         elif name.endswith(".pt"):
             ck = load_checkpoint(path)
             sec = float(ck.get("seconds", 0.0))
@@ -255,10 +256,12 @@ def format_report(r: dict) -> str:
         rows.append(("re-check", f"{rc['violations']} violations / {rc['samples']:,} fresh rollouts: "
                                  f"eps <= {rc['epsilon_bound']:.2e} at confidence 1 - beta"))
     gt = r.get("ground_truth")
+    good = "reachable" if r.get("mode") == "reach" else "safe"
     if gt:
-        rows += [("MSE vs truth", f"{gt['mse']:.4f}"), ("true safe volume", f"{100 * gt['true_volume']:.2f}%"),
+        rows += [("MSE vs truth", f"{gt['mse']:.4f}"), (f"true {good} volume", f"{100 * gt['true_volume']:.2f}%"),
+                 (f"recovered of true {good}", f"{100 * gt['recovered_of_true']:.2f}%"),
                  ("FP rate", f"{100 * gt['fp_rate']:.3f}% of the verified set"),
-                 ("FN rate", f"{100 * gt['fn_rate']:.2f}% of the truly safe states")]
+                 ("FN rate", f"{100 * gt['fn_rate']:.2f}% of the truly {good} states")]
     for name, sl in r.get("slices", {}).items():
         txt = f"recovered {100 * sl['recovered_volume']:.2f}%, learned {100 * sl['learned_volume']:.2f}%"
         if "ground_truth" in sl:

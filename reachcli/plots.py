@@ -100,6 +100,11 @@ def plot_slice(system: System, vf, out: str | Path, xdim: str, ydim: str, spec: 
                 ax.plot(path[0, k, i], path[0, k, j], "o", color="k", ms=3)
             handles.append(Line2D([], [], color="seagreen", lw=1,
                                   label=f"safe-policy rollouts ({int((~bad).sum())} ok, {int(bad.sum())} violate)"))
+    circles = getattr(system, "obstacles_2d", lambda a, b: [])(xdim, ydim)
+    for cx, cy, r in circles:
+        ax.add_patch(plt.Circle((cx, cy), r, facecolor="0.35", edgecolor="k", alpha=0.8, zorder=3))
+    if circles:
+        handles.append(Line2D([], [], marker="o", ls="", color="0.35", markersize=9, label="obstacle"))
     ax.set_xlim(xs[0], xs[-1])
     ax.set_ylim(ys[0], ys[-1])
     fixed = slices.fixed_values(system, spec)

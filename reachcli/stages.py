@@ -484,6 +484,7 @@ def verify(config: Config, model_path: str | Path, out: str | Path, method: str 
         "seed": config.seed,
         "model": str(model_path),
         "system": system.name,
+        "mode": system.mode,
         "config_digest": config.digest(),
         "seconds": time.perf_counter() - start,
     }

@@ -229,6 +229,6 @@ def compare(system: System, vf, truth, delta: float, n: int, g: torch.Generator,
         "fp_rate_denominator": "states in the verified set",
         "fp_of_all": int((verified & ~true_safe).sum()) / n,
         "fn_rate": (int((~verified & true_safe).sum()) / n_true) if n_true else 0.0,
-        "fn_rate_denominator": "truly safe states",
+        "fn_rate_denominator": "truly safe states" if system.mode == "avoid" else "truly reachable states",
         "recovered_of_true": (int((verified & true_safe).sum()) / n_true) if n_true else 0.0,
     }

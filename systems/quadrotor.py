@@ -207,6 +207,10 @@ class Quadrotor(ControlAffineSystem):
         rho, w = disc_extent_reference(x[..., :2], n, self.arm)
         return (rho - w).clamp_min(0.0) - self.collision_radius
 
+    def obstacles_2d(self, xdim: str, ydim: str) -> list[tuple[float, float, float]]:
+        """Circles (centre x, centre y, radius) to draw on a plot over these two states."""
+        return [(0.0, 0.0, self.collision_radius)] if {xdim, ydim} == {"px", "py"} else []
+
     # ---- MPC defaults ---------------------------------------------------------------------
     def mpc_nominal_control(self, x: torch.Tensor) -> torch.Tensor:
         """The reference's zero thrust (free fall), or hover: F = m |Gz| / C_T, which holds a level quadrotor."""
