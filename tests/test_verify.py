@@ -128,3 +128,21 @@ def test_verify_stage_and_plots(tmp_path):
     t = plot_training([tmp_path / "pretrain.metrics.jsonl"], tmp_path / "plots" / "t.png")
     for f in (p, t):
         assert f.stat().st_size > 10_000 and f.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_reach_problem_planted_optimism_lowers_delta():
+    """Reach: the verified set is V < delta; an optimistic V (too low) needs a negative delta."""
+    from toy_systems import DoubleIntegrator
+
+    s = DoubleIntegrator("reach")
+    cfg = GroundTruthConfig(grid=[121, 161], domain=[[-3.0, 4.0], [-3.0, 3.0]], compile=False, dissipation="local",
+                            save_every=0.25)
+    g = gt.make_grid(s, cfg, "cpu", torch.float32)
+    times, values, _ = gt.solve(s, g, cfg)
+    truth = GridValueFunction(s, [a.numpy() for a in g.axes], times, values)
+    res = ver.scenario(s, Shifted(truth, -0.3), small(), torch.Generator().manual_seed(3), "cpu", log=lambda m: None)
+    assert res["rounds"][0]["violations"] > 20 and res["rounds"][-1]["violations"] == 0
+    assert res["delta"] <= -0.2  # delta falls back under (most of) the planted shift
+    assert res["guarantee_holds"]
+    vols = ver.volumes(s, Shifted(truth, -0.3), res["delta"], 20000, torch.Generator().manual_seed(4), "cpu")
+    assert vols["recovered_volume"] < vols["learned_volume"]
