@@ -72,9 +72,12 @@ def run_variant(name: str, profile: str, base: Path, seed: int) -> dict:
         model = d / "finetune.pt"
         if not model.exists():
             stages.finetune(cfg, cur, model)
-    with log.open("w") as f:
-        report = stages.verify(cfg, model, d / "verify.json", None, base / "groundtruth.h5",
-                               log=lambda m: print(m, file=f))
+    vj = d / "verify.json"
+    if vj.exists() and vj.stat().st_mtime > model.stat().st_mtime:  # a rerun verifies only what changed
+        report = json.loads(vj.read_text())
+    else:
+        with log.open("w") as f:
+            report = stages.verify(cfg, model, vj, None, base / "groundtruth.h5", log=lambda m: print(m, file=f))
     gt = report["ground_truth"]
     k12 = report["slices"].get("K=12", {})
     return {"variant": name, "recovered": report["recovered_volume"], "mse": gt["mse"], "fp": gt["fp_rate"],

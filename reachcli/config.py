@@ -145,6 +145,10 @@ class VerifyConfig:
     slices: dict = field(default_factory=dict)  # name -> {state name: value}, e.g. {"K=12": {"K": 12.0}}
 
 
+TRAINING_SECTIONS = ("system", "system_params", "seed", "mpc", "bootstrap", "model", "train", "pretrain",
+                     "curriculum", "finetune")
+
+
 @dataclass
 class Config:
     """A whole pipeline: the system and every stage's parameters."""
@@ -166,10 +170,18 @@ class Config:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
-    def digest(self) -> str:
-        """A short hash of the resolved configuration, recorded as provenance."""
-        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+    def digest(self, sections: tuple[str, ...] | None = None) -> str:
+        """A short hash of the resolved configuration (or of some of its sections), recorded as provenance."""
+        data = self.to_dict()
+        if sections is not None:
+            data = {k: data[k] for k in sections}
+        blob = json.dumps(data, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
+
+    def training_digest(self) -> str:
+        """The hash of what a training stage's result depends on: a resumed run must match it (the device,
+        ground-truth and verify settings may change in between)."""
+        return self.digest(TRAINING_SECTIONS)
 
 
 # ---- building dataclasses from plain data, with type checks -----------------------------------

@@ -228,7 +228,9 @@ def _resumable(config: Config, out: Path, phase: str) -> dict | None:
     if not partial.exists():
         return None
     ck = load_checkpoint(partial)
-    if ck.get("phase") != phase or ck.get("config_digest") != config.digest():
+    same = (ck.get("training_digest") == config.training_digest() if "training_digest" in ck
+            else ck.get("config_digest") == config.digest())
+    if ck.get("phase") != phase or not same:
         raise ReachError(f"{partial}: an interrupted {ck.get('phase')} run with another config; "
                          "delete it to start over")
     return ck

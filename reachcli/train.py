@@ -131,6 +131,7 @@ def save_checkpoint(path: str | Path, model: ValueNetwork, opt: torch.optim.Opti
         "normalization": {"mid": model.x_mid.cpu(), "half": model.x_half.cpu()},
         "config": config.to_dict(),
         "config_digest": config.digest(),
+        "training_digest": config.training_digest(),
         "seed": config.seed,
     }
     with atomic_path(path) as tmp:

@@ -168,3 +168,14 @@ def test_bad_checkpoints_are_named(tmp_path, labels):
     (tmp_path / "q.pt.partial").write_bytes(good.read_bytes())
     with pytest.raises(ReachError, match="another config; delete it"):
         stages.pretrain(smoke("pretrain.steps=9"), labels, tmp_path / "q.pt")
+
+
+def test_resume_ignores_settings_that_do_not_change_training(tmp_path, labels):
+    cfg = smoke("pretrain.steps=5")
+    good = stages.pretrain(cfg, labels, tmp_path / "p.pt")
+    (tmp_path / "q.pt.partial").write_bytes(good.read_bytes())
+    # verify and ground-truth settings (or a new key there) leave a training run resumable
+    out = stages.pretrain(smoke("pretrain.steps=5", "verify.epsilon=0.01", "ground_truth.save_every=0.2"), labels,
+                          tmp_path / "q.pt")
+    assert out.exists() and not (tmp_path / "q.pt.partial").exists()
+    assert train.load_checkpoint(out)["step"] == 5
