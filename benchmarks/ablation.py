@@ -50,6 +50,13 @@ def reuse_from_full(name: str, d: Path, base: Path) -> None:
             shutil.copy2(log, d / log.name)
 
 
+def stage_seconds(d: Path) -> float:
+    """Training time recorded in the variant's checkpoints (copied ones included)."""
+    from reachcli.train import load_checkpoint
+
+    return sum(float(load_checkpoint(d / f).get("seconds", 0.0)) for f in STAGE_SECTIONS if (d / f).exists())
+
+
 def run_variant(name: str, profile: str, base: Path, seed: int) -> dict:
     overrides = VARIANTS[name]
     cfg = load_config(ROOT / "pipelines" / "drone2d.yaml", profile, overrides, seed=seed)
@@ -81,7 +88,8 @@ def run_variant(name: str, profile: str, base: Path, seed: int) -> dict:
     gt = report["ground_truth"]
     k12 = report["slices"].get("K=12", {})
     return {"variant": name, "recovered": report["recovered_volume"], "mse": gt["mse"], "fp": gt["fp_rate"],
-            "k12": k12.get("recovered_volume"), "delta": report["delta"], "seconds": time.perf_counter() - t0}
+            "k12": k12.get("recovered_volume"), "delta": report["delta"],
+            "seconds": stage_seconds(d) + float(report["seconds"]), "this_run_s": time.perf_counter() - t0}
 
 
 def main() -> None:
@@ -102,7 +110,7 @@ def main() -> None:
     print(f"drone2d ablation, profile {a.profile}, seed {a.seed} (paper Table III: full 24.62%, no finetuning "
           "24.37%, no pretraining 24.00%, no time curriculum 23.50%; no refinement: 20.04%, MSE 0.2285)")
     print(f"{'training configuration':<24} {'recovered %':>11} {'K=12 %':>7} {'MSE':>8} {'FP %':>6} {'delta':>8} "
-          f"{'time s':>7}")
+          f"{'time s':>7}")  # training + verify
     for r in rows:
         delta = "empty" if r["delta"] is None else f"{r['delta']:.4f}"
         k12 = "-" if r["k12"] is None else f"{100 * r['k12']:.2f}"
