@@ -21,14 +21,17 @@ from reachcli.valuefn import GridValueFunction
 from systems import get_system
 
 
-def cfg(n: int, dims: int, save_every: float, scheme: str = "weno5", dtype: str = "float64") -> GroundTruthConfig:
+def cfg(n: int, dims: int, save_every: float, scheme: str = "weno5", dtype: str = "float64",
+        compile_: bool = False) -> GroundTruthConfig:
     return GroundTruthConfig(grid=[n] * dims, domain=[[-1.0, 1.0]] * dims, scheme=scheme, dissipation="local",
-                             save_every=save_every, dtype=dtype, compile=False)
+                             save_every=save_every, dtype=dtype, compile=compile_)
 
 
 def pairs(system, n: int, save_every: float = 0.01, dtype=torch.float64):
     t0 = time.perf_counter()
-    axes, times, w, stats, dec = dcp.solve_pairs(system, cfg(n, 2, save_every), "cpu", dtype)
+    name = "float64" if dtype == torch.float64 else "float32"
+    c = cfg(n, 2, save_every, dtype=name, compile_=n > 150)  # the fine grid's 3,000 steps: compiled
+    axes, times, w, stats, dec = dcp.solve_pairs(system, c, "cpu", dtype)
     return dcp.DecomposedValueFunction(system, axes, times, w, dtype=dtype), time.perf_counter() - t0, dec
 
 
