@@ -18,6 +18,7 @@ import torch
 from reachcli import groundtruth as gt
 from reachcli.config import GroundTruthConfig
 from reachcli.errors import ReachError
+from reachcli.valuefn import GridValueFunction
 from systems.base import System
 
 
@@ -66,13 +67,6 @@ class DecomposedValueFunction:
         self.w = w.reshape(len(self.tau), -1).T.contiguous()  # [n0 * n1, K]
         self.axes = [torch.as_tensor(a, dtype=torch.float64, device=self.device) for a in axes]
 
-    @staticmethod
-    def _locate(coord: torch.Tensor, axis: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        n = axis.shape[0]
-        f = ((coord - axis[0]) / (axis[1] - axis[0])).clamp(0, n - 1)
-        i0 = f.floor().long().clamp(max=n - 2)
-        return i0, f - i0
-
     def _sums(self, x: torch.Tensor) -> torch.Tensor:
         """combine_i W(tau_k, x_a, x_b) at every stored tau: ``[B, K]``.
 
@@ -81,8 +75,8 @@ class DecomposedValueFunction:
         """
         a = x[:, self.pairs[:, 0]]  # [B, P]
         b = x[:, self.pairs[:, 1]]
-        i0, wi = self._locate(a, self.axes[0])
-        j0, wj = self._locate(b, self.axes[1])
+        i0, wi = GridValueFunction._locate(a, self.axes[0])
+        j0, wj = GridValueFunction._locate(b, self.axes[1])
         n1 = self.shape[1]
         base = i0 * n1 + j0
         dt = self.w.dtype

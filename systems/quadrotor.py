@@ -173,9 +173,8 @@ class Quadrotor(ControlAffineSystem):
         return g
 
     def dynamics(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        c = body_z(x[..., 3:7])
-        acc = self.thrust_coef / self.mass * u[..., :1] * c
-        acc = acc + torch.tensor([0.0, 0.0, self.gravity], dtype=x.dtype, device=x.device)
+        acc = self.thrust_coef / self.mass * u[..., :1] * body_z(x[..., 3:7])
+        acc = torch.cat([acc[..., :2], acc[..., 2:] + self.gravity], -1)  # no new tensor per step
         return torch.cat([x[..., 7:10], self._quat_rate(x), acc, self._gyro(x) + u[..., 1:4]], -1)
 
     def _control_gains(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
