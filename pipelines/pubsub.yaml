@@ -122,6 +122,7 @@ profiles:
       iterations: 10      # R: 39 x 100 x 30 Gaussian draws per state and iteration dominate on a CPU
     model:
       width: 128
+      omega: 10.0         # a smoother network gives a steadier bang-bang policy (omega 30: delta -0.23)
     train:
       pde_points: 8000
       data_points: 2000

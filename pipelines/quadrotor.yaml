@@ -103,6 +103,7 @@ profiles:
       iterations: 10      # R: the Gaussian noise of N x H x m samples is most of gen-mpc's time on a CPU
     model:
       width: 128
+      omega: 5.0          # benchmarks/quadrotor_policy_check.py: the safe policy holds from 94.3% (omega 30: 83.5%)
     train:
       pde_points: 8000
       data_points: 2000

@@ -119,6 +119,17 @@ def volumes(system: System, vf, delta: float, n: int, g: torch.Generator, device
             "volume_samples": n}
 
 
+def violator_values(system: System, v: torch.Tensor) -> dict | None:
+    """Where the violators' V lie (the inner end first): the next delta is the first, and how far the
+    others trail it says whether a few outliers or a broad band of policy failures set it."""
+    if v.numel() == 0:
+        return None
+    inner = v * system.sign  # larger is deeper inside the learned set, for avoid and reach alike
+    q = torch.quantile(inner.double(), torch.tensor([1.0, 0.99, 0.9, 0.5], dtype=torch.float64, device=v.device))
+    q = (q * system.sign).tolist()
+    return {"worst": q[0], "q99": q[1], "q90": q[2], "median": q[3]}
+
+
 def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, log=print) -> dict:
     """The iterative zero-violation scenario scheme, plus a re-check of the final delta."""
     n = scenario_count(cfg.epsilon, cfg.beta)
@@ -138,8 +149,10 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
         nv = int(bad.sum())
         sec = time.perf_counter() - t0
         rounds.append({"round": r + 1, "delta": delta, "samples": n, "drawn": drawn, "violations": nv,
-                       "seconds": sec, "rollouts_per_s": n / sec})
-        log(f"round {r + 1}: delta {delta:.4g}, {nv} violations among {n:,} rollouts ({n / sec:,.0f} rollouts/s)")
+                       "seconds": sec, "rollouts_per_s": n / sec, "violator_values": violator_values(system, v[bad])})
+        w = rounds[-1]["violator_values"]
+        log(f"round {r + 1}: delta {delta:.4g}, {nv} violations among {n:,} rollouts ({n / sec:,.0f} rollouts/s)"
+            + (f"; violators' V: worst {w['worst']:.4g}, 99% {w['q99']:.4g}, median {w['median']:.4g}" if w else ""))
         if nv == 0:
             break
         delta = float(v[bad].max()) if s > 0 else float(v[bad].min())

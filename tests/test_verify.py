@@ -55,6 +55,10 @@ def test_planted_violations_raise_delta_to_zero_violations(truth):
     assert rounds[0]["violations"] > 20  # round 1 samples the whole box (delta = -inf)
     assert rounds[-1]["violations"] == 0 and res["converged"]
     assert res["delta"] >= 0.25  # delta climbs back over (most of) the planted shift
+    for a, b in zip(rounds[:-1], rounds[1:], strict=True):  # each round's worst violator sets the next round's delta
+        w = a["violator_values"]
+        assert b["delta"] == pytest.approx(w["worst"]) and w["worst"] >= w["q99"] >= w["q90"] >= w["median"]
+    assert rounds[-1]["violator_values"] is None
     assert res["recheck"]["violations"] == 0 and res["guarantee_holds"]
     # the honest value function needs far less correction than the planted optimism
     honest = ver.scenario(s, truth, small(), torch.Generator().manual_seed(0), "cpu", log=lambda m: None)
