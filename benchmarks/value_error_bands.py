@@ -1,0 +1,55 @@
+"""Learned V minus the exact V by band of the true V (where the verified set's delta is decided).
+
+A mean offset can be removed by the finetune; the spread and the optimistic tail near V = 0 are
+what the zero-violation scenario scheme has to cut below. Run (after make pubsub):
+    .venv/bin/python benchmarks/value_error_bands.py pubsub cpu pretrain.pt curriculum.pt finetune.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from reachcli import stages
+from reachcli.config import load_config
+from reachcli.valuefn import load_value_function
+
+ROOT = Path(__file__).resolve().parents[1]
+BANDS = [(-1.5, -0.5), (-0.5, -0.2), (-0.2, -0.05), (-0.05, 0.05), (0.05, 0.2), (0.2, 0.5), (0.5, 2.0),
+         (2.0, float("inf"))]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("case")
+    p.add_argument("profile")
+    p.add_argument("checkpoints", nargs="+", help="files in artifacts/CASE/PROFILE")
+    p.add_argument("--states", type=int, default=200_000)
+    p.add_argument("--seed", type=int, default=5)
+    a = p.parse_args()
+    d = ROOT / "artifacts" / a.case / a.profile
+    cfg = load_config(ROOT / "pipelines" / f"{a.case}.yaml", a.profile.split("-seed")[0], [])
+    s = stages.build_system(cfg)
+    gt = load_value_function(d / "groundtruth.h5")
+    x = s.sample_states(a.states, torch.Generator().manual_seed(a.seed))
+    zero = torch.zeros(x.shape[0])
+    w = gt.value(zero, x)
+    q = torch.tensor([0.001, 0.01, 0.5, 0.99])
+    for name in a.checkpoints:
+        e = load_value_function(d / name).value(zero, x) - w
+        print(f"{name}: rms {float(e.pow(2).mean().sqrt()):.4f}, mean {float(e.mean()):+.4f}")
+        for lo, hi in BANDS:
+            m = (w >= lo) & (w < hi)
+            if int(m.sum()) < 10:
+                continue
+            ee = e[m]
+            qs = torch.quantile(ee, q).tolist()
+            print(f"  true V in [{lo:+.2f}, {hi:+.2f}): n {int(m.sum()):>6}, mean {float(ee.mean()):+.4f}, "
+                  f"rms {float(ee.pow(2).mean().sqrt()):.4f}, 0.1% {qs[0]:+.3f}, 1% {qs[1]:+.3f}, "
+                  f"median {qs[2]:+.3f}, 99% {qs[3]:+.3f}")
+
+
+if __name__ == "__main__":
+    main()
