@@ -122,7 +122,8 @@ profiles:
       iterations: 10      # R: 39 x 100 x 30 Gaussian draws per state and iteration dominate on a CPU
     model:
       width: 128
-      omega: 10.0         # a smoother network gives a steadier bang-bang policy (omega 30: delta -0.23)
+      # omega stays the reference's 30: at omega 10 the MSE halved (0.021, 0.013) but the verified set
+      # fell to 73% and 27% of the true one (two seeds; omega 30, seed 0: 85%); see benchmarks/RESULTS.md
     train:
       pde_points: 8000
       data_points: 2000
