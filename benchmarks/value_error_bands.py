@@ -8,15 +8,12 @@ what the zero-violation scenario scheme has to cut below. Run (after make pubsub
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import torch
+from runs import open_run
 
-from reachcli import stages
-from reachcli.config import load_config
 from reachcli.valuefn import load_value_function
 
-ROOT = Path(__file__).resolve().parents[1]
 BANDS = [(-1.5, -0.5), (-0.5, -0.2), (-0.2, -0.05), (-0.05, 0.05), (0.05, 0.2), (0.2, 0.5), (0.5, 2.0),
          (2.0, float("inf"))]
 
@@ -29,9 +26,7 @@ def main() -> None:
     p.add_argument("--states", type=int, default=200_000)
     p.add_argument("--seed", type=int, default=5)
     a = p.parse_args()
-    d = ROOT / "artifacts" / a.case / a.profile
-    cfg = load_config(ROOT / "pipelines" / f"{a.case}.yaml", a.profile.split("-seed")[0], [])
-    s = stages.build_system(cfg)
+    d, cfg, s = open_run(a.case, a.profile)
     gt = load_value_function(d / "groundtruth.h5")
     x = s.sample_states(a.states, torch.Generator().manual_seed(a.seed))
     zero = torch.zeros(x.shape[0])

@@ -12,16 +12,13 @@ l(x) and the state's largest coordinates. Run (after make pubsub, make quadrotor
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import torch
+from runs import open_run
 
-from reachcli import mpc, stages
+from reachcli import mpc
 from reachcli import verify as ver
-from reachcli.config import load_config
 from reachcli.valuefn import load_value_function
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def main() -> None:
@@ -36,9 +33,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=123)
     p.add_argument("--show", type=int, default=12)
     a = p.parse_args()
-    d = ROOT / "artifacts" / a.case / a.profile
-    cfg = load_config(ROOT / "pipelines" / f"{a.case}.yaml", a.profile.split("-seed")[0], [])
-    s = stages.build_system(cfg)
+    d, cfg, s = open_run(a.case, a.profile)
     vf = load_value_function(d / a.checkpoint)
     g = torch.Generator().manual_seed(a.seed)
     x = s.sample_states(a.draw, g)

@@ -155,7 +155,7 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
             + (f"; violators' V: worst {w['worst']:.4g}, 99% {w['q99']:.4g}, median {w['median']:.4g}" if w else ""))
         if nv == 0:
             break
-        delta = float(v[bad].max()) if s > 0 else float(v[bad].min())
+        delta = w["worst"]  # the largest V among the violators (the smallest for reach)
     if empty:
         delta = s * math.inf
     last = rounds[-1]

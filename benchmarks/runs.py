@@ -1,0 +1,21 @@
+"""A finished pipeline run's folder, its config and its system, for the diagnostic benchmarks.
+
+The folder follows the Makefile's convention: artifacts/<case>/<profile>[-seed<N>].
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from reachcli import stages
+from reachcli.config import Config, load_config
+from systems.base import System
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def open_run(case: str, folder: str) -> tuple[Path, Config, System]:
+    """(run folder, the config that made it, its system) for artifacts/<case>/<folder>."""
+    profile, _, seed = folder.partition("-seed")
+    cfg = load_config(ROOT / "pipelines" / f"{case}.yaml", profile, [], seed=int(seed) if seed else None)
+    return ROOT / "artifacts" / case / folder, cfg, stages.build_system(cfg)
