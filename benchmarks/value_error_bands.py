@@ -28,7 +28,7 @@ def main() -> None:
     a = p.parse_args()
     d, cfg, s = open_run(a.case, a.profile)
     gt = load_value_function(d / "groundtruth.h5")
-    x = s.sample_states(a.states, torch.Generator().manual_seed(a.seed))
+    x = s.sample_states(a.states, torch.Generator().manual_seed(a.seed), verify=True)
     zero = torch.zeros(x.shape[0])
     w = gt.value(zero, x)
     q = torch.tensor([0.001, 0.01, 0.5, 0.99])

@@ -36,7 +36,7 @@ def main() -> None:
     d, cfg, s = open_run(a.case, a.profile)
     vf = load_value_function(d / a.checkpoint)
     g = torch.Generator().manual_seed(a.seed)
-    x = s.sample_states(a.draw, g)
+    x = s.sample_states(a.draw, g, verify=True)
     zero = torch.zeros(x.shape[0])
     v = vf.value(zero, x)
     inner = v * s.sign  # avoid: V > 0 is the set; reach: V < 0, sign -1

@@ -30,8 +30,8 @@ def _label(name: str) -> str:
 
 
 def slice_grid(system: System, xdim: int, ydim: int, spec: dict, n: int = 201) -> tuple:
-    """States on an n x n grid over two dimensions of the box; the others mid-box or as the slice sets them."""
-    sb = system.state_bounds.numpy()
+    """An n x n grid over two dimensions of the box of interest; the others mid-box or as the slice sets them."""
+    sb = system.verify_bounds.numpy()
     xs = np.linspace(sb[xdim, 0], sb[xdim, 1], n)
     ys = np.linspace(sb[ydim, 0], sb[ydim, 1], n)
     X, Y = np.meshgrid(xs, ys, indexing="xy")

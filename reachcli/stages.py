@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -220,6 +221,18 @@ def _check_ckpt_system(path, ck: dict, system: System) -> None:
                         "horizon": ck.get("horizon")}, system)
 
 
+def _check_ckpt_model(path, ck: dict, model_cfg) -> None:
+    """A stage that goes on from a checkpoint builds the config's network: refuse one the weights don't fit.
+
+    A different omega or output scale loads without a shape error and would silently train another function.
+    """
+    mine = asdict(model_cfg)
+    for key, theirs in (ck.get("model_config") or {}).items():
+        if key in mine and mine[key] != theirs:
+            raise ReachError(f"{path}: its network has model.{key} = {theirs}, the config's is {mine[key]} "
+                             f"(pass --set model.{key}={theirs} to go on from it)")
+
+
 def _resumable(config: Config, out: Path, phase: str) -> dict | None:
     """The partial checkpoint of an interrupted run of this stage, if there is one for this config."""
     from reachcli.train import load_checkpoint
@@ -344,6 +357,7 @@ def curriculum(config: Config, inp: str | Path | None, init: str | Path | None, 
     elif init is not None:
         ick = train.load_checkpoint(init)
         _check_ckpt_system(init, ick, system)
+        _check_ckpt_model(init, ick, config.model)
         _restore(ick, model, opt, None, gen)
         if ick["phase"] == "curriculum":
             state = _state_from(ick)
@@ -413,6 +427,7 @@ def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
     fc = config.finetune
     ick = train.load_checkpoint(init)
     _check_ckpt_system(init, ick, system)
+    _check_ckpt_model(init, ick, config.model)
     model = train.build_model(system, config.model, device)
     opt = train.make_optimizer(model, fc.lr)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, fc.lr_decay)
@@ -492,7 +507,7 @@ def verify(config: Config, model_path: str | Path, out: str | Path, method: str 
     }
     slices = {}
     for name, fixed in vc.slices.items():
-        x = ver.slice_states(system, system.sample_states(vc.volume_samples, g, device=device), fixed)
+        x = ver.slice_states(system, system.sample_states(vc.volume_samples, g, device=device, verify=True), fixed)
         v = vf.value(torch.zeros(x.shape[0], device=device), x)
         slices[name] = {"fixed": fixed, "learned_volume": float(ver.in_set(system, v, 0.0).float().mean()),
                         "recovered_volume": float(ver.in_set(system, v, delta).float().mean())

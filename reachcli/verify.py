@@ -99,7 +99,7 @@ def sample_in_set(system: System, vf, delta: float, n: int, cfg: VerifyConfig, g
     got, drawn = [], 0
     count = 0
     while count < n and drawn < cfg.max_candidates:
-        x = system.sample_states(cfg.candidate_batch, g, device=device)
+        x = system.sample_states(cfg.candidate_batch, g, device=device, verify=True)
         drawn += cfg.candidate_batch
         v = vf.value(torch.zeros(x.shape[0], device=device), x)
         keep = x[in_set(system, v, delta)]
@@ -112,7 +112,7 @@ def sample_in_set(system: System, vf, delta: float, n: int, cfg: VerifyConfig, g
 
 def volumes(system: System, vf, delta: float, n: int, g: torch.Generator, device) -> dict:
     """Learned (V > 0) and recovered (V > delta) volumes: fractions of n uniform states of the box."""
-    x = system.sample_states(n, g, device=device)
+    x = system.sample_states(n, g, device=device, verify=True)
     v = vf.value(torch.zeros(n, device=device), x)
     return {"learned_volume": float(in_set(system, v, 0.0).float().mean()),
             "recovered_volume": float(in_set(system, v, delta).float().mean()) if math.isfinite(delta) else 0.0,
@@ -187,7 +187,7 @@ def conformal(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device,
     """eps(delta) from one batch of uniform rollouts; the smallest delta whose eps <= cfg.epsilon."""
     n = cfg.conformal_samples
     t0 = time.perf_counter()
-    x = system.sample_states(n, g, device=device)
+    x = system.sample_states(n, g, device=device, verify=True)
     v = vf.value(torch.zeros(n, device=device), x)
     bad = is_violation(system, rollout_costs(system, vf, x, cfg.dt, cfg.chunk, cfg.integrator))
     sec = time.perf_counter() - t0
@@ -222,7 +222,7 @@ def slice_states(system: System, x: torch.Tensor, fixed: dict) -> torch.Tensor:
 def compare(system: System, vf, truth, delta: float, n: int, g: torch.Generator, device,
             fixed: dict | None = None) -> dict:
     """MSE of V(x, 0) against a ground truth, FP and FN rates of the verified set, the true volume."""
-    x = system.sample_states(n, g, device=device)
+    x = system.sample_states(n, g, device=device, verify=True)
     if fixed:
         x = slice_states(system, x, fixed)
     z = torch.zeros(n, device=device)

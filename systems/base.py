@@ -35,12 +35,24 @@ class System:
         sb, cb = self.state_bounds, self.control_bounds
         if tuple(sb.shape) != (n, 2) or tuple(cb.shape) != (m, 2):
             raise ValueError(f"system {self.name}: state_bounds must be [{n}, 2], control_bounds [{m}, 2]")
+        vb = self.verify_bounds
+        if tuple(vb.shape) != (n, 2) or bool((vb[:, 0] < sb[:, 0]).any() or (vb[:, 1] > sb[:, 1]).any()):
+            raise ValueError(f"system {self.name}: verify_bounds must be [{n}, 2] and inside state_bounds")
 
     # ---- data -----------------------------------------------------------------------------
     @property
     def state_bounds(self) -> torch.Tensor:
-        """Box of interest, ``[n, 2]`` (low, high) in float64."""
+        """Training box, ``[n, 2]`` (low, high) in float64: MPC and PDE states, the network's input scaling."""
         raise NotImplementedError
+
+    @property
+    def verify_bounds(self) -> torch.Tensor:
+        """Box of interest for verification, volumes and plots (the reference's state_verification_range).
+
+        The training box by default; a system may train on a wider box, so that the closed loop, which
+        can leave the box of interest, is queried where the network was trained.
+        """
+        return self.state_bounds
 
     @property
     def control_bounds(self) -> torch.Tensor:
@@ -106,10 +118,11 @@ class System:
         return x
 
     def sample_states(
-        self, n: int, generator: torch.Generator | None = None, *, device=None, dtype=torch.float32
+        self, n: int, generator: torch.Generator | None = None, *, device=None, dtype=torch.float32,
+        verify: bool = False,
     ) -> torch.Tensor:
-        """n states uniform in the box of interest (then made canonical by :meth:`wrap_state`)."""
-        sb = self.state_bounds.to(device=device, dtype=dtype)
+        """n states uniform in the training box, or in the box of interest with ``verify``, made canonical."""
+        sb = (self.verify_bounds if verify else self.state_bounds).to(device=device, dtype=dtype)
         r = torch.rand((n, self.state_dim), generator=generator, device=device, dtype=dtype)
         return self.wrap_state(sb[:, 0] + r * (sb[:, 1] - sb[:, 0]))
 
@@ -132,6 +145,7 @@ class System:
             "state_names": list(self.state_names),
             "control_names": list(self.control_names),
             "state_bounds": self.state_bounds.tolist(),
+            "verify_bounds": self.verify_bounds.tolist(),
             "control_bounds": self.control_bounds.tolist(),
             "angle_dims": list(self.angle_dims),
             "params": self.params(),

@@ -105,6 +105,7 @@ class Quadrotor(ControlAffineSystem):
         position_range: float = 3.0,
         velocity_range: float = 5.0,
         rate_range: float = 5.0,
+        training_rate_range: list[float] | None = None,
         failure: str = "reference",
         nominal: str = "reference",
     ) -> None:
@@ -120,6 +121,10 @@ class Quadrotor(ControlAffineSystem):
         self.horizon = float(horizon)
         self.position_range, self.velocity_range, self.rate_range = map(
             float, (position_range, velocity_range, rate_range))
+        rates = [self.rate_range] * 3 if training_rate_range is None else [float(r) for r in training_rate_range]
+        if len(rates) != 3 or min(rates) < self.rate_range:
+            raise ValueError(f"quadrotor: training_rate_range needs 3 values >= rate_range ({self.rate_range})")
+        self.training_rate_range = rates
         self.failure, self.nominal = failure, nominal
         super().__init__()
 
@@ -128,14 +133,25 @@ class Quadrotor(ControlAffineSystem):
             "collision_radius": self.collision_radius, "arm": self.arm, "thrust_max": self.thrust_max,
             "alpha_max": list(self.alpha_max), "mass": self.mass, "thrust_coef": self.thrust_coef,
             "gravity": self.gravity, "horizon": self.horizon, "position_range": self.position_range,
-            "velocity_range": self.velocity_range, "rate_range": self.rate_range, "failure": self.failure,
+            "velocity_range": self.velocity_range, "rate_range": self.rate_range,
+            "training_rate_range": list(self.training_rate_range), "failure": self.failure,
             "nominal": self.nominal,
         }
 
+    def _box(self, rates: list[float]) -> torch.Tensor:
+        p, v = self.position_range, self.velocity_range
+        return torch.tensor([[-p, p]] * 3 + [[-1.0, 1.0]] * 4 + [[-v, v]] * 3 + [[-w, w] for w in rates],
+                            dtype=torch.float64)
+
     @property
     def state_bounds(self) -> torch.Tensor:
-        p, v, w = self.position_range, self.velocity_range, self.rate_range
-        return torch.tensor([[-p, p]] * 3 + [[-1.0, 1.0]] * 4 + [[-v, v]] * 3 + [[-w, w]] * 3, dtype=torch.float64)
+        """The training box: the box of interest with the body rates widened to ``training_rate_range``."""
+        return self._box(self.training_rate_range)
+
+    @property
+    def verify_bounds(self) -> torch.Tensor:
+        """The reference's box: positions +-3, velocities +-5, body rates +-5."""
+        return self._box([self.rate_range] * 3)
 
     @property
     def control_bounds(self) -> torch.Tensor:

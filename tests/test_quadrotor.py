@@ -124,3 +124,15 @@ def test_hover_nominal_holds_a_level_quadrotor():
     u = s.mpc_nominal_control(x)
     assert abs(float(s.dynamics(x, u)[0, 9])) < 1e-12
     assert float(get_system("quadrotor").mpc_nominal_control(x).abs().sum()) == 0.0  # the reference's zero thrust
+
+
+def test_training_box_widens_the_rates_and_verification_keeps_the_reference_box():
+    s = get_system("quadrotor", {"training_rate_range": [5.0, 5.0, 9.0]})
+    assert s.state_bounds[12].tolist() == [-9.0, 9.0] and s.verify_bounds[12].tolist() == [-5.0, 5.0]
+    assert torch.equal(s.state_bounds[:12], s.verify_bounds[:12])
+    g = torch.Generator().manual_seed(4)
+    train, ver = s.sample_states(20000, g), s.sample_states(20000, g, verify=True)
+    assert float(train[:, 12].abs().max()) > 8.0 and float(ver[:, 12].abs().max()) <= 5.0
+    assert torch.equal(get_system("quadrotor").state_bounds, get_system("quadrotor").verify_bounds)
+    with pytest.raises(ValueError, match="training_rate_range"):
+        get_system("quadrotor", {"training_rate_range": [5.0, 5.0, 4.0]})

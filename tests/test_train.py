@@ -164,6 +164,12 @@ def test_bad_checkpoints_are_named(tmp_path, labels):
     torch.save({"kind": "something"}, tmp_path / "other.pt")
     with pytest.raises(ReachError, match="not a reach checkpoint"):
         train.load_checkpoint(tmp_path / "other.pt")
+    # a network of another omega loads without a shape error: the stages going on from it refuse it
+    with pytest.raises(ReachError, match=r"p.pt: its network has model.omega = 30.0, the config's is 10.0"):
+        stages.curriculum(smoke("model.omega=10"), labels, good, tmp_path / "c.pt")
+    with pytest.raises(ReachError, match=r"model.omega = 30.0.*--set model.omega=30.0"):
+        stages.finetune(smoke("model.omega=10"), good, tmp_path / "f.pt")
+    assert not (tmp_path / "c.pt").exists() and not (tmp_path / "f.pt").exists()
     # a partial checkpoint from another config is not silently resumed
     (tmp_path / "q.pt.partial").write_bytes(good.read_bytes())
     with pytest.raises(ReachError, match="another config; delete it"):
