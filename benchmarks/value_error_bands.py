@@ -1,8 +1,10 @@
 """Learned V minus the exact V by band of the true V (where the verified set's delta is decided).
 
 A mean offset can be removed by the finetune; the spread and the optimistic tail near V = 0 are
-what the zero-violation scenario scheme has to cut below. Run (after make pubsub):
+what the zero-violation scenario scheme has to cut below. A label set (.h5) is checked the same way at
+its own (t, x): how far the MPC labels the network learns from are from the exact V. Run (after make pubsub):
     .venv/bin/python benchmarks/value_error_bands.py pubsub cpu pretrain.pt curriculum.pt finetune.pt
+    .venv/bin/python benchmarks/value_error_bands.py pubsub cpu boot.h5 curriculum.refine-4.h5 finetune.labels-0.h5
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import argparse
 import torch
 from runs import open_run
 
+from reachcli.artifacts import read_labels
 from reachcli.valuefn import load_value_function
 
 BANDS = [(-1.5, -0.5), (-0.5, -0.2), (-0.2, -0.05), (-0.05, 0.05), (0.05, 0.2), (0.2, 0.5), (0.5, 2.0),
@@ -33,14 +36,20 @@ def main() -> None:
     w = gt.value(zero, x)
     q = torch.tensor([0.001, 0.01, 0.5, 0.99])
     for name in a.checkpoints:
-        e = load_value_function(d / name).value(zero, x) - w
+        if name.endswith(".h5"):  # a label set: its labels against the exact V at their (t, x)
+            lab = read_labels(d / name, s)
+            lt, lx = torch.as_tensor(lab.t, dtype=torch.float64), torch.as_tensor(lab.x, dtype=torch.float64)
+            w_lab = gt.value(lt, lx)
+            e, w_now = torch.as_tensor(lab.v, dtype=torch.float64) - w_lab, w_lab
+        else:
+            e, w_now = load_value_function(d / name).value(zero, x) - w, w
         print(f"{name}: rms {float(e.pow(2).mean().sqrt()):.4f}, mean {float(e.mean()):+.4f}")
         for lo, hi in BANDS:
-            m = (w >= lo) & (w < hi)
+            m = (w_now >= lo) & (w_now < hi)
             if int(m.sum()) < 10:
                 continue
             ee = e[m]
-            qs = torch.quantile(ee, q).tolist()
+            qs = torch.quantile(ee, q.to(ee.dtype)).tolist()
             print(f"  true V in [{lo:+.2f}, {hi:+.2f}): n {int(m.sum()):>6}, mean {float(ee.mean()):+.4f}, "
                   f"rms {float(ee.pow(2).mean().sqrt()):.4f}, 0.1% {qs[0]:+.3f}, 1% {qs[1]:+.3f}, "
                   f"median {qs[2]:+.3f}, 99% {qs[3]:+.3f}")

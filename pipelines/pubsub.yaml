@@ -132,6 +132,8 @@ profiles:
       steps: 2000
     curriculum:
       steps: 12000
+      # kappa (curriculum.importance) stays 1: at 5 the boundary error grew (rms 0.119, 0.1% tail -0.40) and
+      # the verified set fell to delta -0.53, 32% of the true set, MSE 0.070 (seed 0; benchmarks/RESULTS.md)
     finetune:
       steps: 1500
       lr: 1.0e-5

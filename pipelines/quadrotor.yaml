@@ -9,6 +9,7 @@ system_params:
   alpha_max: [8.0, 8.0, 4.0]
   horizon: 1.0
   failure: reference      # the reference's l(x), NaN-free; "exact": the true disc-to-cylinder distance
+  training_rate_range: null  # body-rate half-widths [wx, wy, wz] of the training box (null: rate_range, 5)
   nominal: reference      # the reference's zero thrust (free fall); "hover": F = m g / C_T
 seed: 0
 device: cpu
@@ -97,6 +98,10 @@ verify:
 profiles:
   paper: {}
   cpu:
+    system_params:
+      # train on yaw rates up to 9 (alpha_z 4 for T = 1 s from the box edge), verify on the reference's
+      # +-5: the closed loop leaves the box in wz and was queried where the network never trained
+      training_rate_range: [5.0, 5.0, 9.0]
     mpc:
       num_states: 5000    # the paper's smallest |D_MPC| (its Table: 89.8% recovered)
       batch_size: 1000
