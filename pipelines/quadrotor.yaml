@@ -37,6 +37,9 @@ model:
   hidden_layers: 3
   omega: 30.0
   output_scale: 106.066   # value_var / 0.02 with value_var = sqrt(18) / 2
+  # the exact V ignores pz and vz (an infinite cylinder; nothing else reads them): [pz, vz] keeps the
+  # policy's thrust from following a learned dV/dvz. Not measured yet; the reference feeds all 13 states
+  drop_inputs: []
 
 train:
   pde_points: 65000

@@ -9,7 +9,7 @@ value_var / 0.02).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import torch
 from torch import nn
@@ -25,6 +25,9 @@ class ModelConfig:
     hidden_layers: int = 3  # H -> H sine layers after the first in -> H layer (the reference's num_hl)
     omega: float = 30.0  # sin(omega * (W x + b))
     output_scale: float = 50.0  # s; the reference's value_var / 0.02
+    # states the network does not see, so dV/dx there is l's alone: only for states the exact value
+    # provably ignores (the quadrotor's pz and vz: the cylinder is infinite and nothing else reads them)
+    drop_inputs: list[str] = field(default_factory=list)
 
 
 class SineLayer(nn.Module):
@@ -53,8 +56,12 @@ class ValueNetwork(nn.Module):
         sb = system.state_bounds
         self.register_buffer("x_mid", ((sb[:, 0] + sb[:, 1]) / 2).float(), persistent=True)
         self.register_buffer("x_half", ((sb[:, 1] - sb[:, 0]) / 2).float(), persistent=True)
-        self.angles = list(system.angle_dims)
-        self.plain = [i for i in range(n) if i not in self.angles]
+        unknown = [name for name in cfg.drop_inputs if name not in system.state_names]
+        if unknown:
+            raise ValueError(f"model.drop_inputs: {unknown} are not states of {system.name} {list(system.state_names)}")
+        seen = [i for i in range(n) if system.state_names[i] not in cfg.drop_inputs]
+        self.angles = [i for i in system.angle_dims if i in seen]
+        self.plain = [i for i in seen if i not in self.angles]
         n_in = 1 + len(self.plain) + 2 * len(self.angles)
         layers: list[nn.Module] = [SineLayer(n_in, cfg.width, cfg.omega, first=True)]
         layers += [SineLayer(cfg.width, cfg.width, cfg.omega, first=False) for _ in range(cfg.hidden_layers)]

@@ -157,7 +157,10 @@ def load_checkpoint(path: str | Path) -> dict:
 
 def build_model(system: System, model_cfg: ModelConfig | dict, device) -> ValueNetwork:
     cfg = model_cfg if isinstance(model_cfg, ModelConfig) else ModelConfig(**model_cfg)
-    return ValueNetwork(system, cfg).to(device)
+    try:
+        return ValueNetwork(system, cfg).to(device)
+    except ValueError as e:
+        raise ReachError(str(e)) from None
 
 
 # ---- one phase --------------------------------------------------------------------------------

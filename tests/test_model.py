@@ -1,5 +1,6 @@
 """The value network: exact boundary condition, input normalisation, gradients against finite differences."""
 
+import pytest
 import torch
 from toy_systems import Pendulum
 
@@ -88,3 +89,26 @@ def test_written_out_gradients_equal_autograd():
         gb = torch.autograd.grad((slow[1] ** 2).sum() + (slow[2] ** 2).sum(), p)
         for a, b in zip(ga, gb, strict=True):
             torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-7)
+
+
+def test_dropped_inputs_leave_only_the_failure_functions_gradient():
+    from systems import get_system
+
+    s = get_system("quadrotor")
+    torch.manual_seed(0)
+    m = ValueNetwork(s, ModelConfig(width=24, hidden_layers=2, output_scale=2.0, drop_inputs=["pz", "vz"])).double()
+    assert m.features(torch.zeros(1), s.sample_states(1)).shape[-1] == 1 + 13 - 2
+    g = torch.Generator().manual_seed(5)
+    x = s.sample_states(40, g, dtype=torch.float64)
+    t = torch.rand(40, generator=g, dtype=torch.float64)
+    v, _, dvdx = m.value_and_grads(t, x)
+    moved = x.clone()
+    moved[:, 2] += 1.3
+    moved[:, 9] -= 2.0
+    torch.testing.assert_close(m(t, moved), v)  # l ignores pz, vz too: V does
+    dvdx = dvdx.detach()
+    assert float(dvdx[:, [2, 9]].abs().max()) == 0.0 and float(dvdx[:, [0, 1, 10]].abs().min()) > 0.0
+    for a, b in zip(m.value_and_grads(t, x), m.value_and_grads_autograd(t, x), strict=True):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-9)
+    with pytest.raises(ValueError, match=r"model.drop_inputs: \['zz'\] are not states of quadrotor"):
+        ValueNetwork(s, ModelConfig(drop_inputs=["zz"]))
