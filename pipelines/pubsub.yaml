@@ -123,7 +123,7 @@ profiles:
     model:
       width: 128
       # omega stays the reference's 30: at omega 10 the MSE halved (0.021, 0.013) but the verified set
-      # fell to 73% and 27% of the true one (two seeds; omega 30, seed 0: 85%); see benchmarks/RESULTS.md
+      # fell to 73% and 27% of the true one (omega 30: 85% and 88.5%, MSE 0.041 and 0.004); benchmarks/RESULTS.md
     train:
       pde_points: 8000
       data_points: 2000
