@@ -39,14 +39,12 @@ def box_exits(s, vf, x0: torch.Tensor, dt: float, method: str) -> tuple[torch.Te
     largest overshoot beyond the box, and the first time l <= 0 (avoid) or the horizon."""
     sb = s.state_bounds.to(x0)
     steps = int(round(float(s.horizon) / dt))
-    x, n = x0.clone(), x0.shape[0]
+    x, n = x0, x0.shape[0]
     first_out = torch.full_like(x0, float("inf"))
     over = torch.zeros_like(x0)
     fail = torch.full((n,), float(s.horizon))
     for k in range(steps):
-        t = torch.full((n,), k * dt)
-        u = s.clamp_control(x, vf.safe_control(t, mpc.clip_to_box(s, x)).to(x.dtype))
-        x = mpc.step(s, x, u, dt, method)
+        x = ver.policy_step(s, vf, k * dt, x, dt, method)
         o = torch.maximum(x - sb[:, 1], sb[:, 0] - x).clamp_min(0.0)
         first_out = torch.where((o > 0) & first_out.isinf(), torch.full_like(o, (k + 1) * dt), first_out)
         over = torch.maximum(over, o)

@@ -64,6 +64,13 @@ def epsilon_bound(k: int, n: int, beta: float) -> float:
 
 
 # ---- rollouts under the learned policy ------------------------------------------------------------
+def policy_step(system: System, vf, t: float, x: torch.Tensor, dt: float, method: str = "euler") -> torch.Tensor:
+    """One step of the learned safe policy as verify rolls it: the network at the box-clipped state."""
+    tt = torch.full((x.shape[0],), t, dtype=x.dtype, device=x.device)
+    u = system.clamp_control(x, vf.safe_control(tt, clip_to_box(system, x)).to(x.dtype))
+    return step(system, x, u, dt, method)
+
+
 def rollout_costs(system: System, vf, x0: torch.Tensor, dt: float, chunk: int = 100_000,
                   method: str = "euler") -> torch.Tensor:
     """min_k l(x_k) along the learned safe policy from t = 0 to T (forward Euler, dt); network at the
@@ -75,10 +82,7 @@ def rollout_costs(system: System, vf, x0: torch.Tensor, dt: float, chunk: int = 
         x = x0[i:i + chunk]
         cost = system.boundary(x)
         for k in range(steps):
-            t = torch.full((x.shape[0],), k * dt, dtype=x.dtype, device=x.device)
-            u = vf.safe_control(t, clip_to_box(system, x)).to(x.dtype)
-            u = system.clamp_control(x, u)
-            x = step(system, x, u, dt, method)
+            x = policy_step(system, vf, k * dt, x, dt, method)
             cost = torch.minimum(cost, system.boundary(x))
         out.append(cost)
     return torch.cat(out) if out else torch.zeros(0, device=x0.device)
