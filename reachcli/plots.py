@@ -17,7 +17,7 @@ from matplotlib.lines import Line2D  # noqa: E402
 
 from reachcli import slices  # noqa: E402
 from reachcli.artifacts import atomic_path  # noqa: E402
-from reachcli.mpc import step  # noqa: E402
+from reachcli.verify import policy_step  # noqa: E402
 from systems.base import System  # noqa: E402
 
 UNITS = {"z": "m", "vz": "m/s", "K": "", "x": "m", "y": "m", "px": "m", "py": "m", "pz": "m", "vx": "m/s",
@@ -42,14 +42,16 @@ def slice_grid(system: System, xdim: int, ydim: int, spec: dict, n: int = 201) -
 
 
 def policy_rollouts(system: System, vf, x0: torch.Tensor, t0: float, dt: float, integrator: str = "rk4") -> tuple:
-    """States ``[steps + 1, K, n]`` of the learned safe policy from ``x0`` over [t0, T], and min l so far."""
+    """States ``[steps + 1, K, n]`` of the learned safe policy from ``x0`` over [t0, T], and min l so far.
+
+    Each step is verify's (`verify.policy_step`: the network at the box-clipped state), so a drawn
+    trajectory is the one verification counted.
+    """
     steps = max(1, int(round((float(system.horizon) - t0) / dt)))
-    x, t = x0.clone(), t0
+    x = x0.clone()
     path, cost = [x], system.boundary(x)
-    for _ in range(steps):
-        u = system.clamp_control(x, vf.safe_control(torch.full((x.shape[0],), t), x).to(x))
-        x = step(system, x, u, dt, integrator)
-        t += dt
+    for k in range(steps):
+        x = policy_step(system, vf, t0 + k * dt, x, dt, integrator)
         path.append(x)
         cost = torch.minimum(cost, system.boundary(x))
     return torch.stack(path).detach().cpu().numpy(), cost.detach().cpu().numpy()

@@ -134,6 +134,36 @@ def test_verify_stage_and_plots(tmp_path):
         assert f.stat().st_size > 10_000 and f.read_bytes()[:4] == b"\x89PNG"
 
 
+class Recorder:
+    """The truth's policy, remembering every state the policy was asked at."""
+
+    def __init__(self, vf):
+        self.vf, self.system, self.seen = vf, vf.system, []
+
+    def value(self, t, x):
+        return self.vf.value(t, x)
+
+    def safe_control(self, t, x):
+        self.seen.append(x.clone())
+        return self.vf.safe_control(t, x)
+
+
+def test_plot_rollouts_are_verify_rollouts(truth):
+    from reachcli.plots import policy_rollouts
+
+    s = truth.system
+    lo, hi = s.state_bounds[:, 0], s.state_bounds[:, 1]
+    x0 = s.sample_states(64, torch.Generator().manual_seed(3))
+    x0[:16, 1] = hi[1] - 0.05  # fast climbers at the box's vz edge: the closed loop leaves the box
+    rec = Recorder(truth)
+    path, cost = policy_rollouts(s, rec, x0, 0.0, 0.05, "euler")
+    seen = torch.cat(rec.seen)
+    assert bool(((seen >= lo) & (seen <= hi)).all())  # the network is never asked outside its box
+    assert bool((torch.as_tensor(path) > hi).any())  # ... although the trajectories leave it
+    want = ver.rollout_costs(s, truth, x0, 0.05, method="euler")
+    assert np.allclose(cost, want.numpy(), atol=1e-6)
+
+
 def test_reach_problem_planted_optimism_lowers_delta():
     """Reach: the verified set is V < delta; an optimistic V (too low) needs a negative delta."""
     from toy_systems import DoubleIntegrator
