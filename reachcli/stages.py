@@ -271,6 +271,23 @@ def refine_labels(config: Config, system: System, vf, t_switch: float, index: in
     return write_labels(out, LabelSet(t=t, x=x, v=v, attrs=attrs))
 
 
+def near_boundary_states(system: System, vf, n: int, t: float, band: float, g: torch.Generator, device,
+                         chunk: int = 20_000, max_draws: int = 2_000_000) -> torch.Tensor:
+    """``n`` uniform states with |V(t, x)| < band (rejection sampling): the finetune's labels where the
+    verified level is decided."""
+    found, drawn = [], 0
+    while sum(len(f) for f in found) < n:
+        if drawn >= max_draws:
+            raise ReachError(f"config key 'finetune.boundary_band' ({band:g}): only {sum(len(f) for f in found)} "
+                             f"of {drawn} uniform states have |V| below it, {n} wanted; widen the band")
+        x = system.sample_states(chunk, g, device=device)
+        with torch.no_grad():
+            v = vf.value(torch.full((chunk,), t, dtype=x.dtype, device=device), x)
+        found.append(x[v.abs() < band])
+        drawn += chunk
+    return torch.cat(found)[:n]
+
+
 def policy_labels(config: Config, system: System, vf, index: int, out: str | Path, parents: list) -> Path:
     """Finetune labels (spec 4): costs of rolling out the learned safe policy, bootstrapped and thinned."""
     fc = config.finetune
@@ -289,6 +306,9 @@ def policy_labels(config: Config, system: System, vf, index: int, out: str | Pat
         k = full if b <= int(math.ceil(nb / 2)) else int(torch.randint(1, k_max + 1, (1,), generator=g, device=device))
         steps = torch.full((size,), k, dtype=torch.long, device=device)
         t0 = big_t - steps.to(x0.dtype) * fc.dt
+        n_edge = int(round(size * fc.boundary_fraction))
+        if n_edge:
+            x0[:n_edge] = near_boundary_states(system, vf, n_edge, float(t0[0]), fc.boundary_band, g, device)
         zeros = torch.zeros(size, k, system.control_dim, device=device)
         traj_x, _ = mpc.rollout_trajectory(system, x0, zeros, steps, fc.dt, vf.safe_control, t0,
                                            torch.zeros_like(steps), config.mpc.integrator)
@@ -425,6 +445,10 @@ def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
 
     system, device, out = build_system(config), resolve_device(config.device), Path(out)
     fc = config.finetune
+    if not 0.0 <= fc.boundary_fraction <= 1.0:
+        raise ReachError(f"config key 'finetune.boundary_fraction' must be in [0, 1], got {fc.boundary_fraction}")
+    if not fc.boundary_band > 0.0:
+        raise ReachError(f"config key 'finetune.boundary_band' must be > 0, got {fc.boundary_band}")
     ick = train.load_checkpoint(init)
     _check_ckpt_system(init, ick, system)
     _check_ckpt_model(init, ick, config.model)

@@ -152,6 +152,32 @@ def test_finetune_and_checkpoint_as_value_function(tmp_path, labels):
         stages.curriculum(cfg, labels, fin, tmp_path / "bad.pt")
 
 
+def test_finetune_rollouts_can_start_near_the_boundary(tmp_path, labels):
+    from reachcli.artifacts import read_labels
+    from reachcli.valuefn import load_value_function
+
+    pre = stages.pretrain(smoke("pretrain.steps=5"), labels, tmp_path / "pre.pt")
+    vf = load_value_function(pre)
+
+    def start_values(*sets):  # |V(0, x)| at the rollout starts of the finetune's label set
+        path = stages.policy_labels(smoke(*sets), vf.system, vf, 0, tmp_path / f"l{len(sets)}.h5", [])
+        lab = read_labels(path, vf.system)
+        x = torch.as_tensor(lab.x[abs(lab.t) < 0.005])  # starts whose own label was kept (t0 = 0)
+        return vf.value(torch.zeros(len(x)), x).detach().abs()
+
+    uniform = start_values()
+    edge = start_values("finetune.boundary_fraction=1.0", "finetune.boundary_band=0.3")
+    assert len(edge) > 10 and len(uniform) > 10
+    assert float(uniform.max()) > 1.0 and float(edge.max()) < 0.3
+    x = stages.near_boundary_states(vf.system, vf, 300, 0.4, 0.2, torch.Generator().manual_seed(1), "cpu")
+    assert x.shape == (300, 3) and float(vf.value(torch.full((300,), 0.4), x).abs().max()) < 0.2
+    with pytest.raises(ReachError, match=r"finetune.boundary_band' \(1e-12\): only 0 of 2000000"):
+        stages.near_boundary_states(vf.system, vf, 5, 0.0, 1e-12, torch.Generator().manual_seed(0), "cpu",
+                                    chunk=500_000)
+    with pytest.raises(ReachError, match=r"'finetune.boundary_fraction' must be in \[0, 1\], got 1.5"):
+        stages.finetune(smoke("finetune.boundary_fraction=1.5"), pre, tmp_path / "f.pt")
+
+
 def test_bad_checkpoints_are_named(tmp_path, labels):
     cfg = smoke("pretrain.steps=5")
     good = stages.pretrain(cfg, labels, tmp_path / "p.pt")
