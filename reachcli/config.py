@@ -123,8 +123,8 @@ class FinetuneConfig:
     dt: float = 0.005  # rollout step of the policy labels
     keep_fraction: float = 0.6667  # share kept of the labels with t > 0 (all t = 0 labels are kept)
     relabel_every: int = 20000  # steps between new policy labels
-    boundary_fraction: float = 0.0  # share of rollout starts near the learned boundary (0: uniform, the reference)
-    boundary_band: float = 0.25  # "near": |V_theta(t0, x)| < band, by rejection from uniform states
+    boundary_fraction: float = 0.0  # share of the t0 = 0 rollout starts near the learned boundary (0: the reference)
+    boundary_band: float = 0.25  # "near": |V_theta(0, x)| < band, by rejection from uniform states
 
 
 @dataclass

@@ -306,9 +306,9 @@ def policy_labels(config: Config, system: System, vf, index: int, out: str | Pat
         k = full if b <= int(math.ceil(nb / 2)) else int(torch.randint(1, k_max + 1, (1,), generator=g, device=device))
         steps = torch.full((size,), k, dtype=torch.long, device=device)
         t0 = big_t - steps.to(x0.dtype) * fc.dt
-        n_edge = int(round(size * fc.boundary_fraction))
+        n_edge = int(round(size * fc.boundary_fraction)) if k == full else 0  # t0 = 0, where verify looks
         if n_edge:
-            x0[:n_edge] = near_boundary_states(system, vf, n_edge, float(t0[0]), fc.boundary_band, g, device)
+            x0[:n_edge] = near_boundary_states(system, vf, n_edge, 0.0, fc.boundary_band, g, device)
         zeros = torch.zeros(size, k, system.control_dim, device=device)
         traj_x, _ = mpc.rollout_trajectory(system, x0, zeros, steps, fc.dt, vf.safe_control, t0,
                                            torch.zeros_like(steps), config.mpc.integrator)
