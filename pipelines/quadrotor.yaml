@@ -37,8 +37,8 @@ model:
   hidden_layers: 3
   omega: 30.0
   output_scale: 106.066   # value_var / 0.02 with value_var = sqrt(18) / 2
-  # the exact V ignores pz and vz (an infinite cylinder; nothing else reads them): [pz, vz] keeps the
-  # policy's thrust from following a learned dV/dvz. Not measured yet; the reference feeds all 13 states
+  # states the network does not see; the reference feeds all 13 (the cpu profile drops pz and vz,
+  # which the exact V ignores: an infinite cylinder, and nothing else reads them)
   drop_inputs: []
 
 train:
@@ -112,6 +112,10 @@ profiles:
     model:
       width: 128
       omega: 5.0          # benchmarks/quadrotor_policy_check.py: the safe policy holds from 94.3% (omega 30: 83.5%)
+      # the exact V ignores pz and vz; with them the deep violators left the box in pz/vz first
+      # (benchmarks/violators.py). Without them, seed 0: verified 14.3% -> 24.3%, round-1 violators
+      # 4,580 -> 3,706; seed 1: still empty (rare failures at V 2.4-3.3; benchmarks/RESULTS.md)
+      drop_inputs: [pz, vz]
     train:
       pde_points: 8000
       data_points: 2000
