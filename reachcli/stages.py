@@ -275,15 +275,16 @@ def near_boundary_states(system: System, vf, n: int, t: float, band: float, g: t
                          chunk: int = 20_000, max_draws: int = 2_000_000) -> torch.Tensor:
     """``n`` uniform states with |V(t, x)| < band (rejection sampling): the finetune's labels where the
     verified level is decided."""
-    found, drawn = [], 0
-    while sum(len(f) for f in found) < n:
+    found, have, drawn = [], 0, 0
+    while have < n:
         if drawn >= max_draws:
-            raise ReachError(f"config key 'finetune.boundary_band' ({band:g}): only {sum(len(f) for f in found)} "
-                             f"of {drawn} uniform states have |V| below it, {n} wanted; widen the band")
+            raise ReachError(f"config key 'finetune.boundary_band' ({band:g}): only {have} of {drawn} uniform "
+                             f"states have |V| below it, {n} wanted; widen the band")
         x = system.sample_states(chunk, g, device=device)
         with torch.no_grad():
             v = vf.value(torch.full((chunk,), t, dtype=x.dtype, device=device), x)
         found.append(x[v.abs() < band])
+        have += len(found[-1])
         drawn += chunk
     return torch.cat(found)[:n]
 
