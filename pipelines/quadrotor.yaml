@@ -127,7 +127,11 @@ profiles:
     finetune:
       steps: 1500
       lr: 1.0e-5
-      num_states: 2000
+      # the deep violators that set delta are rare (2e-4 at V > 1: fast approaches where V is optimistic);
+      # 2,000 starts once never saw them. 50,000 starts, new labels every 300 steps: verified 24.3% / 0% ->
+      # 46.4% / 45.5% (seeds 0 / 1; benchmarks/RESULTS.md, "Fifth quality runs")
+      num_states: 50000
+      relabel_every: 300
     verify:
       dt: 0.01
       integrator: rk4

@@ -450,6 +450,8 @@ def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
         raise ReachError(f"config key 'finetune.boundary_fraction' must be in [0, 1], got {fc.boundary_fraction}")
     if not fc.boundary_band > 0.0:
         raise ReachError(f"config key 'finetune.boundary_band' must be > 0, got {fc.boundary_band}")
+    if fc.relabel_every < 1:
+        raise ReachError(f"config key 'finetune.relabel_every' must be >= 1, got {fc.relabel_every}")
     ick = train.load_checkpoint(init)
     _check_ckpt_system(init, ick, system)
     _check_ckpt_model(init, ick, config.model)

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import torch
 from conftest import PIPELINE, ROOT
@@ -176,6 +177,29 @@ def test_finetune_rollouts_can_start_near_the_boundary(tmp_path, labels):
                                     chunk=500_000)
     with pytest.raises(ReachError, match=r"'finetune.boundary_fraction' must be in \[0, 1\], got 1.5"):
         stages.finetune(smoke("finetune.boundary_fraction=1.5"), pre, tmp_path / "f.pt")
+
+
+def test_finetune_relabels_from_the_current_policy(tmp_path, labels):
+    """Every relabel_every steps new policy labels replace the old: one label set per block, each drawn
+    from the network of that step (so the rollouts differ), the checkpoint naming the last one."""
+    from reachcli.artifacts import read_labels
+    from reachcli.valuefn import load_value_function
+
+    cfg = smoke("finetune.relabel_every=8")  # 20 steps: label sets at steps 0, 8 and 16
+    pre = stages.pretrain(cfg, labels, tmp_path / "pre.pt")
+    fin = stages.finetune(cfg, pre, tmp_path / "fin.pt")
+    sets = sorted(tmp_path.glob("fin.labels-*.h5"))
+    assert [p.name for p in sets] == ["fin.labels-0.h5", "fin.labels-1.h5", "fin.labels-2.h5"]
+    system = stages.build_system(cfg)
+    lab = [read_labels(p, system) for p in sets]
+    assert [int(x.attrs["relabel"]) for x in lab] == [0, 1, 2]
+    vf0 = load_value_function(pre)  # the same draws from the starting network: set 0 alone is theirs
+    same = [read_labels(stages.policy_labels(cfg, system, vf0, i, tmp_path / f"p{i}.h5", []), system) for i in (0, 2)]
+    assert len(same[0].v) == len(lab[0].v) and np.allclose(same[0].v, lab[0].v, atol=1e-6)
+    assert not (len(same[1].v) == len(lab[2].v) and np.allclose(same[1].v, lab[2].v, atol=1e-6))
+    assert torch.load(fin, weights_only=True)["labels_path"] == str(sets[-1])
+    with pytest.raises(ReachError, match=r"'finetune.relabel_every' must be >= 1, got 0"):
+        stages.finetune(smoke("finetune.relabel_every=0"), pre, tmp_path / "f.pt")
 
 
 def test_bad_checkpoints_are_named(tmp_path, labels):
