@@ -5,13 +5,5 @@
 # (the 2026-12-15 measurement: fraction 0.5, band 0.3, 6,000 rollout starts; benchmarks/RESULTS.md)
 set -euo pipefail
 case_=${1:?case, e.g. pubsub}; folder=${2:?run folder, e.g. cpu-seed1}; extra=${3:-}
-cd "$(dirname "$0")/.."
-profile=${folder%%-seed*}
-seed=$([[ $folder == *-seed* ]] && echo "--seed ${folder##*-seed}" || true)
-d=artifacts/$case_/$folder
-sets="--set finetune.boundary_fraction=${FRACTION:-0.5} --set finetune.boundary_band=${BAND:-0.3} $extra"
-gt=$([[ -f $d/groundtruth.h5 ]] && echo "--ground-truth $d/groundtruth.h5" || true)
-# shellcheck disable=SC2086
-.venv/bin/reach finetune --config pipelines/$case_.yaml --profile "$profile" $seed $sets --checkpoint $d/curriculum.pt --out $d/finetune-edge.pt
-# shellcheck disable=SC2086
-.venv/bin/reach verify --config pipelines/$case_.yaml --profile "$profile" $seed $sets --checkpoint $d/finetune-edge.pt $gt --out $d/verify-edge.json
+exec bash "$(dirname "$0")/finetune_variant.sh" "$case_" "$folder" edge \
+  "--set finetune.boundary_fraction=${FRACTION:-0.5} --set finetune.boundary_band=${BAND:-0.3} $extra"
