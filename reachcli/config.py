@@ -125,6 +125,9 @@ class FinetuneConfig:
     relabel_every: int = 20000  # steps between new policy labels
     boundary_fraction: float = 0.0  # share of the t0 = 0 rollout starts near the learned boundary (0: the reference)
     boundary_band: float = 0.25  # "near": |V_theta(0, x)| < band, by rejection from uniform states
+    # share of each data batch drawn from the false positives found so far: at every relabel, the labels
+    # the network then calls safe that its rollouts call unsafe join a pool kept over relabels (0: the reference)
+    failure_fraction: float = 0.0
 
 
 @dataclass

@@ -326,6 +326,26 @@ def policy_labels(config: Config, system: System, vf, index: int, out: str | Pat
     return write_labels(out, labels)
 
 
+def failure_pool(config: Config, system: System, vf, labels_path: str | Path, previous: str | Path | None,
+                 out: str | Path) -> Path:
+    """The previous pool plus the false positives of ``labels_path`` under ``vf`` (labels unsafe where the
+    network says safe): the rare failures that a uniform draw of the labels would rarely show the finetune."""
+    from reachcli.losses import false_positives
+
+    new = read_labels(labels_path, system)
+    v = vf.value(torch.as_tensor(new.t), torch.as_tensor(new.x))
+    keep = false_positives(system, v, torch.as_tensor(new.v, device=v.device)).cpu().numpy()
+    t, x, val = new.t[keep], new.x[keep], new.v[keep]
+    parents = [str(labels_path)]
+    if previous is not None:
+        old = read_labels(previous, system)
+        t, x, val = np.concatenate([old.t, t]), np.concatenate([old.x, x]), np.concatenate([old.v, val])
+        parents.append(str(previous))
+    attrs = {**provenance(config, "failure-pool", parents), **system_attrs(system),
+             "found": int(keep.sum()), "relabel": int(new.attrs.get("relabel", 0)), "shard": ""}
+    return write_labels(out, LabelSet(t=t, x=x, v=val, attrs=attrs))
+
+
 def _labels(path, system, device):
     from reachcli.train import Labels
 
@@ -452,6 +472,8 @@ def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
         raise ReachError(f"config key 'finetune.boundary_band' must be > 0, got {fc.boundary_band}")
     if fc.relabel_every < 1:
         raise ReachError(f"config key 'finetune.relabel_every' must be >= 1, got {fc.relabel_every}")
+    if not 0.0 <= fc.failure_fraction < 1.0:
+        raise ReachError(f"config key 'finetune.failure_fraction' must be in [0, 1), got {fc.failure_fraction}")
     ick = train.load_checkpoint(init)
     _check_ckpt_system(init, ick, system)
     _check_ckpt_model(init, ick, config.model)
@@ -478,7 +500,14 @@ def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
         if not path.exists():
             policy_labels(config, system, NetworkValueFunction(model), index, path, [str(init)])
         st.labels_path = str(path)
-        return _labels(path, system, device)
+        labels = _labels(path, system, device)
+        if fc.failure_fraction <= 0.0:
+            return labels
+        pool = out.with_name(f"{out.stem}.failures-{index}.h5")
+        if not pool.exists():  # the network now is the one that drew these labels (also on a resume)
+            previous = out.with_name(f"{out.stem}.failures-{index - 1}.h5") if index else None
+            failure_pool(config, system, NetworkValueFunction(model), path, previous, pool)
+        return train.MixedLabels(labels, _labels(pool, system, device), fc.failure_fraction)
 
     labels = relabel(state)
     log = train.MetricsLog(metrics_path(out), "finetune", state.step)

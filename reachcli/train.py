@@ -71,6 +71,28 @@ class Labels:
         return self.t[idx], self.x[idx], self.v[idx]
 
 
+class MixedLabels:
+    """A label set plus a pool of hard labels: each draw takes ``fraction`` of its n from the pool."""
+
+    def __init__(self, labels: Labels, pool: Labels, fraction: float) -> None:
+        self.labels, self.pool, self.fraction = labels, pool, fraction
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def sample(self, n: int, t_lo: float, g: torch.Generator):
+        """Like :meth:`Labels.sample`, the pool's share mixed in at random places (all from the set if the
+        pool has none in the window)."""
+        n_pool = int(round(n * self.fraction)) if len(self.pool) else 0
+        hard = self.pool.sample(n_pool, t_lo, g) if n_pool else None
+        if hard is None:
+            return self.labels.sample(n, t_lo, g)
+        rest = self.labels.sample(n - n_pool, t_lo, g) if n > n_pool else None
+        parts = [hard] if rest is None else [rest, hard]
+        perm = torch.randperm(n, generator=g, device=hard[0].device)
+        return tuple(torch.cat([p[i] for p in parts])[perm] for i in range(3))
+
+
 # ---- the window and the refinement schedule (integer steps: no float drift) ----------------------
 def window_start(config: Config, phase: str, step: int, big_t: float) -> float:
     """The window's start t after ``step`` steps of a phase: T for pretrain, the curriculum's, 0 after."""

@@ -198,8 +198,41 @@ def test_finetune_relabels_from_the_current_policy(tmp_path, labels):
     assert len(same[0].v) == len(lab[0].v) and np.allclose(same[0].v, lab[0].v, atol=1e-6)
     assert not (len(same[1].v) == len(lab[2].v) and np.allclose(same[1].v, lab[2].v, atol=1e-6))
     assert torch.load(fin, weights_only=True)["labels_path"] == str(sets[-1])
+    assert not list(tmp_path.glob("fin.failures-*"))  # no pool by default (the reference)
     with pytest.raises(ReachError, match=r"'finetune.relabel_every' must be >= 1, got 0"):
         stages.finetune(smoke("finetune.relabel_every=0"), pre, tmp_path / "f.pt")
+
+
+def test_finetune_keeps_a_pool_of_its_false_positives(tmp_path, labels):
+    """finetune.failure_fraction: at each relabel the labels unsafe where the network says safe join a
+    pool kept over relabels, and that share of every data batch is drawn from it."""
+    from reachcli.artifacts import read_labels
+    from reachcli.losses import false_positives
+    from reachcli.valuefn import load_value_function
+
+    pre = stages.pretrain(smoke("pretrain.steps=5"), labels, tmp_path / "pre.pt")
+    cfg = smoke("finetune.relabel_every=8", "finetune.failure_fraction=0.25", "finetune.num_states=200")
+    stages.finetune(cfg, pre, tmp_path / "fin.pt")
+    system = stages.build_system(cfg)
+    pools = [read_labels(tmp_path / f"fin.failures-{i}.h5", system) for i in range(3)]
+    sets = [read_labels(tmp_path / f"fin.labels-{i}.h5", system) for i in range(3)]
+    vf0 = load_value_function(pre)  # pool 0: exactly the false positives of set 0 under the starting network
+    fp0 = false_positives(system, vf0.value(torch.as_tensor(sets[0].t), torch.as_tensor(sets[0].x)),
+                          torch.as_tensor(sets[0].v)).numpy()
+    assert fp0.sum() > 0 and len(pools[0]) == fp0.sum() and np.array_equal(pools[0].v, sets[0].v[fp0])
+    assert (pools[0].v < 0).all() and int(pools[0].attrs["found"]) == fp0.sum()
+    for a, b in zip(pools, pools[1:], strict=False):  # kept: each pool starts with the one before
+        assert len(b) == len(a) + int(b.attrs["found"]) and np.array_equal(b.v[:len(a)], a.v)
+    # the mix: 25% of a draw from the pool (marked by t = 5 here), at random places
+    base = train.Labels(sets[0], "cpu")
+    marked = read_labels(tmp_path / "fin.failures-0.h5", system)
+    marked.t[:] = 5.0
+    mix = train.MixedLabels(base, train.Labels(marked, "cpu"), 0.25)
+    t, _, _ = mix.sample(400, 0.0, torch.Generator().manual_seed(0))
+    assert int((t == 5.0).sum()) == 100 and not (t[:300] != 5.0).all()
+    with pytest.raises(ReachError, match=r"'finetune.failure_fraction' must be in \[0, 1\), got 1.0"):
+        stages.finetune(smoke("finetune.failure_fraction=1.0"), pre, tmp_path / "f.pt")
+    assert not list(tmp_path.glob("f.*"))
 
 
 def test_bad_checkpoints_are_named(tmp_path, labels):
