@@ -131,7 +131,11 @@ profiles:
       # 2,000 starts once never saw them. 50,000 starts, new labels every 300 steps: verified 24.3% / 0% ->
       # 46.4% / 45.5% (seeds 0 / 1; benchmarks/RESULTS.md, "Fifth quality runs")
       num_states: 50000
-      relabel_every: 300
+      # those failures were still 0.1-0.2% of the labels: the labels the network calls safe that its
+      # rollouts call unsafe are kept over relabels and make 40% of every data batch; new labels every
+      # 150 steps. Verified 46.4% / 45.5% -> 78.1% / 81.3% (benchmarks/RESULTS.md, "Sixth quality runs")
+      failure_fraction: 0.4
+      relabel_every: 150
     verify:
       dt: 0.01
       integrator: rk4
