@@ -89,8 +89,9 @@ class MixedLabels:
             return self.labels.sample(n, t_lo, g)
         rest = self.labels.sample(n - n_pool, t_lo, g) if n > n_pool else None
         parts = [hard] if rest is None else [rest, hard]
-        perm = torch.randperm(n, generator=g, device=hard[0].device)
-        return tuple(torch.cat([p[i] for p in parts])[perm] for i in range(3))
+        t, x, v = (torch.cat([p[i] for p in parts]) for i in range(3))
+        perm = torch.randperm(len(t), generator=g, device=t.device)  # < n when the set has no label in the window
+        return t[perm], x[perm], v[perm]
 
 
 # ---- the window and the refinement schedule (integer steps: no float drift) ----------------------
