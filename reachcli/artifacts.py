@@ -41,6 +41,14 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
             tmp.unlink()
 
 
+def runtime() -> dict:
+    """The torch build and its CPU thread count: float sums (hence artifacts) repeat bit for bit only when
+    both are the same, so a rerun that differs can be told apart from a bug."""
+    import torch
+
+    return {"torch_version": str(torch.__version__), "torch_threads": torch.get_num_threads()}
+
+
 def provenance(config, stage: str, parents: list[str | Path] | None = None, **extra) -> dict:
     """Attributes every artifact carries: what made it, from what, with which configuration."""
     return {
@@ -51,6 +59,7 @@ def provenance(config, stage: str, parents: list[str | Path] | None = None, **ex
         "config_digest": config.digest(),
         "parents": [str(p) for p in (parents or [])],
         "package_version": __version__,
+        **runtime(),
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         **extra,
     }

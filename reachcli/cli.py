@@ -370,7 +370,8 @@ def info_cmd(file: Annotated[Path, typer.Argument(help="An artifact: label set, 
         typer.echo(f"{file}  (checkpoint, {file.stat().st_size / 1e6:.2f} MB)")
         for k in ("phase", "step", "lambda", "refinements", "pending_refine", "labels_path", "history", "parents",
                   "seconds", "system",
-                  "system_name", "state_names", "horizon", "mode", "seed", "config_digest", "model_config"):
+                  "system_name", "state_names", "horizon", "mode", "seed", "config_digest", "model_config",
+                  "torch_version", "torch_threads"):
             typer.echo(f"  {k:<22} {ck.get(k)}")
         n = sum(v.numel() for v in ck["model"].values())
         typer.echo(f"  {'parameters':<22} {n:,}")

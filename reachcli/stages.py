@@ -15,7 +15,7 @@ import torch
 
 from reachcli import groundtruth as gt
 from reachcli import mpc
-from reachcli.artifacts import LabelSet, check_system, provenance, read_labels, write_groundtruth, write_labels
+from reachcli.artifacts import LabelSet, check_system, provenance, read_labels, runtime, write_groundtruth, write_labels
 from reachcli.bootstrap import bootstrap_labels
 from reachcli.config import Config
 from reachcli.errors import ReachError
@@ -559,6 +559,7 @@ def verify(config: Config, model_path: str | Path, out: str | Path, method: str 
         "system": system.name,
         "mode": system.mode,
         "config_digest": config.digest(),
+        **runtime(),
         "seconds": time.perf_counter() - start,
     }
     slices = {}

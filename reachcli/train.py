@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from reachcli import losses
-from reachcli.artifacts import LabelSet, atomic_path
+from reachcli.artifacts import LabelSet, atomic_path, runtime
 from reachcli.config import Config
 from reachcli.errors import ReachError
 from reachcli.model import ModelConfig, ValueNetwork
@@ -156,6 +156,7 @@ def save_checkpoint(path: str | Path, model: ValueNetwork, opt: torch.optim.Opti
         "config_digest": config.digest(),
         "training_digest": config.training_digest(),
         "seed": config.seed,
+        **runtime(),
     }
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)

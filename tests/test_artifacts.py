@@ -1,10 +1,14 @@
 """Artifacts: label-set round trip, schema checks, atomic writes, and shard merging."""
 
+from pathlib import Path
+
 import h5py
 import numpy as np
 import pytest
+import torch
 
-from reachcli.artifacts import LabelSet, atomic_path, check_system, merge_labels, read_labels, write_labels
+from reachcli.artifacts import LabelSet, atomic_path, check_system, merge_labels, provenance, read_labels, write_labels
+from reachcli.config import load_config
 from reachcli.errors import ReachError
 from systems import Drone2D
 
@@ -27,6 +31,22 @@ def test_round_trip(tmp_path):
     assert back.attrs["state_names"] == ["z", "vz", "K"]
     assert back.attrs["mpc"] == {"samples": 100} and back.attrs["parents"] == ["a.h5"]
     assert back.attrs["num_labels"] == 10 and back.attrs["kind"] == "labels"
+
+
+def test_provenance_records_the_thread_count(tmp_path):
+    # float sums, hence artifacts, repeat bit for bit only at the same torch build and thread count
+    cfg = load_config(Path(__file__).parents[1] / "pipelines" / "drone2d.yaml", "smoke", [])
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        lab = make_labels(**provenance(cfg, "bootstrap", ["mpc.h5"]))
+        torch.set_num_threads(2)
+        again = make_labels(**provenance(cfg, "bootstrap", ["mpc.h5"]))
+    finally:
+        torch.set_num_threads(before)
+    back = read_labels(write_labels(tmp_path / "l.h5", lab), Drone2D())
+    assert back.attrs["torch_threads"] == 1 and back.attrs["torch_version"] == torch.__version__
+    assert again.attrs["torch_threads"] == 2 and back.attrs["config_digest"] == cfg.digest()
 
 
 def test_schema_errors(tmp_path):

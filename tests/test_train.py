@@ -144,6 +144,7 @@ def test_finetune_and_checkpoint_as_value_function(tmp_path, labels):
     fin = stages.finetune(cfg, cur, tmp_path / "fin.pt")
     ck = torch.load(fin, weights_only=True)
     assert ck["phase"] == "finetune" and ck["step"] == 20 and ck["parents"] == [str(cur)]
+    assert ck["torch_threads"] == torch.get_num_threads() and ck["torch_version"] == torch.__version__
     assert ck["optimizer"]["param_groups"][0]["lr"] < cfg.finetune.lr  # the decay ran
     vf = load_value_function(fin)
     x = torch.tensor([[1.5, 0.0, 12.0], [0.2, -3.0, 1.0]])
