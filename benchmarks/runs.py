@@ -5,6 +5,7 @@ The folder follows the Makefile's convention: artifacts/<case>/<profile>[-seed<N
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 from reachcli import stages
@@ -19,3 +20,15 @@ def open_run(case: str, folder: str) -> tuple[Path, Config, System]:
     profile, _, seed = folder.partition("-seed")
     cfg = load_config(ROOT / "pipelines" / f"{case}.yaml", profile, [], seed=int(seed) if seed else None)
     return ROOT / "artifacts" / case / folder, cfg, stages.build_system(cfg)
+
+
+def deep_state_parser(doc: str, depth: float, seed: int) -> argparse.ArgumentParser:
+    """The arguments of the diagnostics that roll out states deep inside a run's learned set."""
+    p = argparse.ArgumentParser(description=doc.splitlines()[0])
+    p.add_argument("case")
+    p.add_argument("profile")
+    p.add_argument("--checkpoint", default="finetune.pt")
+    p.add_argument("--depth", type=float, default=depth, help="keep states with sign * V > depth")
+    p.add_argument("--draw", type=int, default=300_000, help="uniform states drawn")
+    p.add_argument("--seed", type=int, default=seed)
+    return p

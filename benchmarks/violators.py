@@ -12,10 +12,8 @@ box before it failed (there the network only sees the clipped state). Run (after
 
 from __future__ import annotations
 
-import argparse
-
 import torch
-from runs import open_run
+from runs import deep_state_parser, open_run
 
 from reachcli import mpc
 from reachcli import verify as ver
@@ -54,15 +52,9 @@ def box_exits(s, vf, x0: torch.Tensor, dt: float, method: str) -> tuple[torch.Te
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("case")
-    p.add_argument("profile")
-    p.add_argument("--checkpoint", default="finetune.pt")
-    p.add_argument("--depth", type=float, default=0.1, help="keep states with sign * V > depth")
-    p.add_argument("--draw", type=int, default=300_000, help="uniform states drawn")
+    p = deep_state_parser(__doc__, depth=0.1, seed=123)
     p.add_argument("--truth", action="store_true", help="also evaluate groundtruth.h5 of the run")
     p.add_argument("--mpc", action="store_true", help="also run the pipeline's MPC (full T) from each violator")
-    p.add_argument("--seed", type=int, default=123)
     p.add_argument("--show", type=int, default=12)
     p.add_argument("--zero-grad", default="", help="comma-separated states: re-roll the violators with dV/dx "
                    "set to zero there (e.g. pz,vz for the quadrotor, whose exact V ignores them)")

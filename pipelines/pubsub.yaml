@@ -138,6 +138,9 @@ profiles:
       steps: 1500
       lr: 1.0e-5
       num_states: 2000
+      # failure_fraction stays 0: at 0.4 (20,000 starts, new labels every 150 steps) seed 0's first pool
+      # was 400 labels and the value rose everywhere (verified set empty); at 0.1, 85.7% / 88.1% of the
+      # true set against 84.7% / 88.5% (benchmarks/RESULTS.md, "Seventh quality runs")
     verify:
       dt: 0.01
       integrator: rk4

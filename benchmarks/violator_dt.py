@@ -1,0 +1,47 @@
+"""Are verify's deep violators artefacts of its time step? Re-roll them at finer and coarser steps.
+
+Draws uniform states, keeps those with sign * V(x, 0) above --depth, rolls the learned safe policy out
+with the pipeline's verify settings, and rolls each violator out again at other (integrator, dt) pairs:
+if they still violate at a fine step, the control hold of the verify's dt is not what sets delta. Run:
+    .venv/bin/python benchmarks/violator_dt.py quadrotor cpu-seed1 --checkpoint finetune-pool4r.pt --depth 0.2
+"""
+
+from __future__ import annotations
+
+import time
+
+import torch
+from runs import deep_state_parser, open_run
+
+from reachcli import verify as ver
+from reachcli.valuefn import load_value_function
+
+OTHERS = [("rk4", 0.005), ("rk4", 0.0025), ("euler", 0.005), ("euler", 0.0025), ("rk4", 0.02)]
+
+
+def main() -> None:
+    a = deep_state_parser(__doc__, depth=0.2, seed=777).parse_args()
+    d, cfg, s = open_run(a.case, a.profile)
+    vf = load_value_function(d / a.checkpoint)
+    vc = cfg.verify
+    start = time.perf_counter()
+    x = s.sample_states(a.draw, torch.Generator().manual_seed(a.seed), verify=True)
+    v = vf.value(torch.zeros(x.shape[0]), x)
+    deep = v * s.sign > a.depth
+    x, v = x[deep], v[deep]
+    bad = ver.is_violation(s, ver.rollout_costs(s, vf, x, vc.dt, vc.chunk, vc.integrator))
+    print(f"{a.case}/{a.profile}/{a.checkpoint}: {int(deep.sum()):,} of {a.draw:,} states with sign*V > {a.depth}; "
+          f"{int(bad.sum())} violate at {vc.integrator} dt {vc.dt} ({time.perf_counter() - start:.0f} s)")
+    if not bad.any():
+        return
+    xb = x[bad]
+    print("their V:", " ".join(f"{float(u):.3f}" for u in v[bad]))
+    for method, dt in OTHERS:
+        cost = ver.rollout_costs(s, vf, xb, dt, vc.chunk, method)
+        still = ver.is_violation(s, cost)
+        print(f"  {method} dt {dt}: {int(still.sum())} of {xb.shape[0]} still violate; trajectory costs "
+              + " ".join(f"{float(c):+.3f}" for c in cost))
+
+
+if __name__ == "__main__":
+    main()
