@@ -8,7 +8,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import torch
+
 from reachcli import stages
+from reachcli import verify as ver
 from reachcli.config import Config, load_config
 from systems.base import System
 
@@ -32,3 +35,14 @@ def deep_state_parser(doc: str, depth: float, seed: int) -> argparse.ArgumentPar
     p.add_argument("--draw", type=int, default=300_000, help="uniform states drawn")
     p.add_argument("--seed", type=int, default=seed)
     return p
+
+
+def deep_violators(s: System, vf, cfg: Config, draw: int, depth: float, seed: int):
+    """Uniform states with sign * V(x, 0) > depth, their V, their verify rollout costs and which violate."""
+    x = s.sample_states(draw, torch.Generator().manual_seed(seed), verify=True)
+    v = vf.value(torch.zeros(x.shape[0]), x)
+    deep = v * s.sign > depth  # avoid: V > 0 is the set; reach: V < 0, sign -1
+    x, v = x[deep], v[deep]
+    vc = cfg.verify
+    cost = ver.rollout_costs(s, vf, x, vc.dt, vc.chunk, vc.integrator)
+    return x, v, cost, ver.is_violation(s, cost)

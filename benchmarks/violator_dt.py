@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import time
 
-import torch
-from runs import deep_state_parser, open_run
+from runs import deep_state_parser, deep_violators, open_run
 
 from reachcli import verify as ver
 from reachcli.valuefn import load_value_function
@@ -25,12 +24,8 @@ def main() -> None:
     vf = load_value_function(d / a.checkpoint)
     vc = cfg.verify
     start = time.perf_counter()
-    x = s.sample_states(a.draw, torch.Generator().manual_seed(a.seed), verify=True)
-    v = vf.value(torch.zeros(x.shape[0]), x)
-    deep = v * s.sign > a.depth
-    x, v = x[deep], v[deep]
-    bad = ver.is_violation(s, ver.rollout_costs(s, vf, x, vc.dt, vc.chunk, vc.integrator))
-    print(f"{a.case}/{a.profile}/{a.checkpoint}: {int(deep.sum()):,} of {a.draw:,} states with sign*V > {a.depth}; "
+    x, v, _, bad = deep_violators(s, vf, cfg, a.draw, a.depth, a.seed)
+    print(f"{a.case}/{a.profile}/{a.checkpoint}: {x.shape[0]:,} of {a.draw:,} states with sign*V > {a.depth}; "
           f"{int(bad.sum())} violate at {vc.integrator} dt {vc.dt} ({time.perf_counter() - start:.0f} s)")
     if not bad.any():
         return

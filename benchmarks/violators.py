@@ -13,7 +13,7 @@ box before it failed (there the network only sees the clipped state). Run (after
 from __future__ import annotations
 
 import torch
-from runs import deep_state_parser, open_run
+from runs import deep_state_parser, deep_violators, open_run
 
 from reachcli import mpc
 from reachcli import verify as ver
@@ -61,17 +61,9 @@ def main() -> None:
     a = p.parse_args()
     d, cfg, s = open_run(a.case, a.profile)
     vf = load_value_function(d / a.checkpoint)
-    g = torch.Generator().manual_seed(a.seed)
-    x = s.sample_states(a.draw, g, verify=True)
-    zero = torch.zeros(x.shape[0])
-    v = vf.value(zero, x)
-    inner = v * s.sign  # avoid: V > 0 is the set; reach: V < 0, sign -1
-    deep = inner > a.depth
-    x, v = x[deep], v[deep]
+    x, v, cost, bad = deep_violators(s, vf, cfg, a.draw, a.depth, a.seed)
     vc = cfg.verify
-    cost = ver.rollout_costs(s, vf, x, vc.dt, vc.chunk, vc.integrator)
-    bad = ver.is_violation(s, cost)
-    print(f"{a.case}/{a.profile}: {int(deep.sum()):,} of {a.draw:,} states have sign*V > {a.depth}; "
+    print(f"{a.case}/{a.profile}: {x.shape[0]:,} of {a.draw:,} states have sign*V > {a.depth}; "
           f"{int(bad.sum())} violate under the learned policy ({float(bad.float().mean()):.2e})")
     if not bad.any():
         return
