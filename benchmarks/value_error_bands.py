@@ -5,6 +5,7 @@ what the zero-violation scenario scheme has to cut below. A label set (.h5) is c
 its own (t, x): how far the MPC labels the network learns from are from the exact V. Run (after make pubsub):
     .venv/bin/python benchmarks/value_error_bands.py pubsub cpu pretrain.pt curriculum.pt finetune.pt
     .venv/bin/python benchmarks/value_error_bands.py pubsub cpu boot.h5 curriculum.refine-4.h5 finetune.labels-0.h5
+With --by-state x0, the states with true |V| < 0.1 are also split by |x0| (where on the boundary the tail is).
 """
 
 from __future__ import annotations
@@ -28,8 +29,11 @@ def main() -> None:
     p.add_argument("checkpoints", nargs="+", help="files in artifacts/CASE/PROFILE")
     p.add_argument("--states", type=int, default=200_000)
     p.add_argument("--seed", type=int, default=5)
+    p.add_argument("--by-state", help="also split the band |V| < 0.1 by |this state| (a state name)")
     a = p.parse_args()
     d, cfg, s = open_run(a.case, a.profile)
+    if a.by_state is not None and a.by_state not in s.state_names:
+        p.error(f"--by-state: {a.by_state!r} is not a state of {s.name} {list(s.state_names)}")
     gt = load_value_function(d / "groundtruth.h5")
     x = s.sample_states(a.states, torch.Generator().manual_seed(a.seed), verify=True)
     zero = torch.zeros(x.shape[0])
@@ -53,6 +57,21 @@ def main() -> None:
             print(f"  true V in [{lo:+.2f}, {hi:+.2f}): n {int(m.sum()):>6}, mean {float(ee.mean()):+.4f}, "
                   f"rms {float(ee.pow(2).mean().sqrt()):.4f}, 0.1% {qs[0]:+.3f}, 1% {qs[1]:+.3f}, "
                   f"median {qs[2]:+.3f}, 99% {qs[3]:+.3f}")
+        if a.by_state is not None and not name.endswith(".h5"):
+            by_state(e, w, x[:, s.state_names.index(a.by_state)].abs(), a.by_state)
+
+
+def by_state(e: torch.Tensor, w: torch.Tensor, size: torch.Tensor, state: str) -> None:
+    """The error of the states with true |V| < 0.1, by bins of one state's magnitude."""
+    band = w.abs() < 0.1
+    edges = [0.0, 0.05, 0.1, 0.2, 0.3, 0.35, 0.39, 0.41, 0.45, 0.5, 0.7, float("inf")]
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        m = band & (size >= lo) & (size < hi)
+        ee = e[m]
+        if len(ee) < 10:
+            continue
+        print(f"    |V| < 0.1, |{state}| in [{lo:.2f}, {hi:.2f}): n {int(m.sum()):>5}, mean {float(ee.mean()):+.4f}, "
+              f"rms {float(ee.pow(2).mean().sqrt()):.4f}, 0.1% {float(torch.quantile(ee, 0.001)):+.3f}")
 
 
 if __name__ == "__main__":
