@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 
 import torch
-from runs import open_run
+from runs import error_stats, open_run
 
 from reachcli import stages, train
 from reachcli.valuefn import NetworkValueFunction, load_value_function
@@ -48,8 +48,7 @@ def main() -> None:
 
     def report(tag: str, v: torch.Tensor) -> None:
         e = v - w
-        print(f"{tag}: rms {float(e.pow(2).mean().sqrt()):.4f}; true |V| < 0.05: mean {float(e[band].mean()):+.4f}, "
-              f"rms {float(e[band].pow(2).mean().sqrt()):.4f}, 0.1% {float(torch.quantile(e[band], 0.001)):+.3f}")
+        print(f"{tag}: rms {float(e.pow(2).mean().sqrt()):.4f}; true |V| < 0.05: {error_stats(e[band])}")
 
     prev = NetworkValueFunction(model).value(zero, x)
     report("start", prev)

@@ -25,6 +25,12 @@ def open_run(case: str, folder: str) -> tuple[Path, Config, System]:
     return ROOT / "artifacts" / case / folder, cfg, stages.build_system(cfg)
 
 
+def error_stats(e: torch.Tensor) -> str:
+    """'mean, rms, 0.1% quantile' of value errors (the optimistic tail is what the verify's delta cuts)."""
+    return (f"mean {float(e.mean()):+.4f}, rms {float(e.pow(2).mean().sqrt()):.4f}, "
+            f"0.1% {float(torch.quantile(e, 0.001)):+.3f}")
+
+
 def deep_state_parser(doc: str, depth: float, seed: int) -> argparse.ArgumentParser:
     """The arguments of the diagnostics that roll out states deep inside a run's learned set."""
     p = argparse.ArgumentParser(description=doc.splitlines()[0])

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 
 import torch
-from runs import open_run
+from runs import error_stats, open_run
 
 from reachcli.artifacts import read_labels
 from reachcli.valuefn import load_value_function
@@ -70,8 +70,7 @@ def by_state(e: torch.Tensor, w: torch.Tensor, size: torch.Tensor, state: str) -
         ee = e[m]
         if len(ee) < 10:
             continue
-        print(f"    |V| < 0.1, |{state}| in [{lo:.2f}, {hi:.2f}): n {int(m.sum()):>5}, mean {float(ee.mean()):+.4f}, "
-              f"rms {float(ee.pow(2).mean().sqrt()):.4f}, 0.1% {float(torch.quantile(ee, 0.001)):+.3f}")
+        print(f"    |V| < 0.1, |{state}| in [{lo:.2f}, {hi:.2f}): n {int(m.sum()):>5}, {error_stats(ee)}")
 
 
 if __name__ == "__main__":

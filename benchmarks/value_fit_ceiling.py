@@ -14,7 +14,7 @@ import dataclasses
 import time
 
 import torch
-from runs import open_run
+from runs import error_stats, open_run
 
 from reachcli.model import ValueNetwork
 from reachcli.valuefn import load_value_function
@@ -57,11 +57,9 @@ def main() -> None:
         v = torch.cat([model(torch.zeros(len(c)), c) for c in x_te.split(20_000)])
     e = v - y_te
     band = y_te.abs() < 0.1
-    eb = e[band]
     print(f"{a.case}/{a.profile}: width {mc.width}, omega {mc.omega}, {a.steps} steps at lr {a.lr} "
           f"({time.perf_counter() - start:.0f} s): rms {float(e.pow(2).mean().sqrt()):.4f}; |V| < 0.1: "
-          f"n {int(band.sum())}, mean {float(eb.mean()):+.4f}, rms {float(eb.pow(2).mean().sqrt()):.4f}, "
-          f"0.1% {float(torch.quantile(eb, 0.001)):+.3f}")
+          f"n {int(band.sum())}, {error_stats(e[band])}")
 
 
 if __name__ == "__main__":
