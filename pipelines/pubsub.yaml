@@ -135,13 +135,16 @@ profiles:
       # kappa (curriculum.importance) stays 1: at 5 the boundary error grew (rms 0.119, 0.1% tail -0.40) and
       # the verified set fell to delta -0.53, 32% of the true set, MSE 0.070 (seed 0; benchmarks/RESULTS.md)
     finetune:
-      # 10,000 steps from 2e-5 down to 3.7e-7, new labels every 2,000: verified 84.7% / 88.5% -> 88.9% / 89.2%
-      # of the true set, MSE 0.041 / 0.0036 -> 0.0081 / 0.0013 (seeds 0 / 1). What is left sits on the exact V's
-      # ridge at x0 near 0. lr 3e-5 went unstable on seed 0 (benchmarks/RESULTS.md, "Eighth quality runs")
-      steps: 10000
+      # 32,000 steps at 2,000 collocation points (the curriculum's 8,000 cost twice the time per step), from 2e-5
+      # down to 3.7e-7, new labels every 6,400: verified 89.6% / 90.4% of the true set, MSE 0.0014 / 0.0007
+      # (seeds 0 / 1). 10,000 steps at 8,000 points in the same time: 88.9% / 89.2%, MSE 0.0081 / 0.0013. What is
+      # left sits on the exact V's ridge at x0 near 0. lr 3e-5 went unstable on seed 0 (benchmarks/RESULTS.md,
+      # "Eighth quality runs", "Ninth quality runs")
+      steps: 32000
+      pde_points: 2000
       lr: 2.0e-5
-      lr_decay: 0.9996
-      relabel_every: 2000
+      lr_decay: 0.999875
+      relabel_every: 6400
       num_states: 2000
       # failure_fraction stays 0: at 0.4 (20,000 starts, new labels every 150 steps) seed 0's first pool
       # was 400 labels and the value rose everywhere (verified set empty); at 0.1, 85.7% / 88.1% of the

@@ -242,6 +242,8 @@ def format_report(r: dict) -> str:
     rows = [("method", r["method"]), ("epsilon / beta", f"{r['epsilon']:g} / {r['beta']:g}"),
             ("delta", "empty set" if r["delta"] is None else f"{r['delta']:.5f}"),
             ("guarantee holds", r.get("guarantee_holds")),
+            *([("rounds converged", "no: the last round still had violations; delta moved to their worst, "
+                                    "which only the re-check tested")] if r.get("converged") is False else []),
             ("learned volume", f"{100 * r['learned_volume']:.2f}%"),
             ("recovered volume", f"{100 * r['recovered_volume']:.2f}%")]
     for rd in r.get("rounds", []):

@@ -123,6 +123,7 @@ class FinetuneConfig:
     dt: float = 0.005  # rollout step of the policy labels
     keep_fraction: float = 0.6667  # share kept of the labels with t > 0 (all t = 0 labels are kept)
     relabel_every: int = 20000  # steps between new policy labels
+    pde_points: int = 0  # collocation points per finetune step (0: train.pde_points, as the reference)
     boundary_fraction: float = 0.0  # share of the t0 = 0 rollout starts near the learned boundary (0: the reference)
     boundary_band: float = 0.25  # "near": |V_theta(0, x)| < band, by rejection from uniform states
     # share of each data batch drawn from the false positives found so far: at every relabel, the labels

@@ -474,6 +474,8 @@ def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
         raise ReachError(f"config key 'finetune.relabel_every' must be >= 1, got {fc.relabel_every}")
     if not 0.0 <= fc.failure_fraction < 1.0:
         raise ReachError(f"config key 'finetune.failure_fraction' must be in [0, 1), got {fc.failure_fraction}")
+    if fc.pde_points < 0:
+        raise ReachError(f"config key 'finetune.pde_points' must be >= 0 (0: train.pde_points), got {fc.pde_points}")
     ick = train.load_checkpoint(init)
     _check_ckpt_system(init, ick, system)
     _check_ckpt_model(init, ick, config.model)

@@ -224,7 +224,8 @@ def train_step(model: ValueNetwork, opt: torch.optim.Optimizer, config: Config, 
     batch = labels.sample(tc.data_points, -math.inf if phase == "pretrain" else t_lo, g) if use_data else None
     if batch is None and not use_pde:
         raise ReachError("pretrain: the label set is empty")
-    pde_pts = sample_pde(system, tc.pde_points, t_lo, tc.time_margin, g, device) if use_pde else None
+    n_pde = config.finetune.pde_points if phase == "finetune" and config.finetune.pde_points > 0 else tc.pde_points
+    pde_pts = sample_pde(system, n_pde, t_lo, tc.time_margin, g, device) if use_pde else None
     g_pde = [torch.zeros_like(p) for p in params]
     g_data = [torch.zeros_like(p) for p in params]
     totals = {"pde": 0.0, "data": 0.0, "fp": 0.0}

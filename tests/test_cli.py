@@ -1,5 +1,6 @@
 """The ``reach`` command end to end on the smoke profile, and one-line errors for bad input."""
 
+import math
 import os
 import subprocess
 import sys
@@ -67,6 +68,19 @@ def test_smoke_pipeline(tmp_path):
     again = tmp_path / "again.h5"
     assert reach("gen-mpc", *SMOKE, "--out", again).returncode == 0
     np.testing.assert_array_equal(read_labels(again).v, read_labels(mpc).v)
+
+
+def test_report_says_when_the_rounds_did_not_converge():
+    """A scenario run whose last round still found violations says so (the JSON's converged: false)."""
+    from reachcli.cli import format_report
+
+    rd = [{"round": 1, "delta": math.inf, "samples": 10, "drawn": 10, "violations": 3},
+          {"round": 2, "delta": -0.1, "samples": 10, "drawn": 30, "violations": 1}]
+    r = {"method": "scenario", "epsilon": 1e-3, "beta": 1e-16, "delta": -0.12, "guarantee_holds": True,
+         "learned_volume": 0.4, "recovered_volume": 0.3, "rounds": rd, "seconds": 1.0}
+    assert "converged" not in format_report({**r, "converged": True})
+    line = next(ln for ln in format_report({**r, "converged": False}).splitlines() if "converged" in ln)
+    assert "no: the last round still had violations" in line
 
 
 def test_shards_merge_to_the_unsharded_run(tmp_path):

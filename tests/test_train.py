@@ -236,6 +236,24 @@ def test_finetune_keeps_a_pool_of_its_false_positives(tmp_path, labels):
     assert not list(tmp_path.glob("f.*"))
 
 
+def test_finetune_pde_points_sets_its_collocation_count(monkeypatch, tmp_path, labels):
+    """finetune.pde_points draws that many PDE points per finetune step; the other phases keep
+    train.pde_points, and 0 (the default) means train.pde_points in the finetune too."""
+    cfg = smoke("finetune.pde_points=100")
+    system = stages.build_system(cfg)
+    seen, sample = [], train.sample_pde
+    monkeypatch.setattr(train, "sample_pde", lambda s, n, *a: (seen.append(n), sample(s, n, *a))[1])
+    g = torch.Generator().manual_seed(0)
+    for c, phase in ((cfg, "finetune"), (cfg, "curriculum"), (smoke(), "finetune")):
+        model = train.build_model(system, c.model, "cpu")
+        train.train_step(model, train.make_optimizer(model, 1e-5), c, train.TrainState(phase=phase), None, 0.0, g)
+    assert seen == [100, cfg.train.pde_points, cfg.train.pde_points] and cfg.train.pde_points != 100
+    pre = stages.pretrain(smoke("pretrain.steps=2"), labels, tmp_path / "pre.pt")
+    with pytest.raises(ReachError, match=r"'finetune.pde_points' must be >= 0 \(0: train.pde_points\), got -1"):
+        stages.finetune(smoke("finetune.pde_points=-1"), pre, tmp_path / "f.pt")
+    assert not list(tmp_path.glob("f.*"))
+
+
 def test_bad_checkpoints_are_named(tmp_path, labels):
     cfg = smoke("pretrain.steps=5")
     good = stages.pretrain(cfg, labels, tmp_path / "p.pt")
