@@ -137,7 +137,8 @@ profiles:
     finetune:
       # 32,000 steps at 2,000 collocation points (the curriculum's 8,000 cost twice the time per step), from 2e-5
       # down to 3.7e-7, new labels every 6,400: verified 89.6% / 90.4% of the true set, MSE 0.0014 / 0.0007
-      # (seeds 0 / 1). 10,000 steps at 8,000 points in the same time: 88.9% / 89.2%, MSE 0.0081 / 0.0013. What is
+      # (seeds 0 / 1, one thread; alone, `make pubsub [SEED=1]`: 91.3% / 91.6%, MSE 0.0009 / 0.0008, 31-41 min).
+      # 10,000 steps at 8,000 points in the same time: 88.9% / 89.2%, MSE 0.0081 / 0.0013. What is
       # left sits on the exact V's ridge at x0 near 0. lr 3e-5 went unstable on seed 0 (benchmarks/RESULTS.md,
       # "Eighth quality runs", "Ninth quality runs")
       steps: 32000
