@@ -21,9 +21,9 @@ ROOT = Path(__file__).resolve().parents[1]
 def child(size: int, threads: int, device: str, system: str, profile: str) -> dict:
     import torch
 
-    from reachcli import mpc
-    from reachcli.bootstrap import bootstrap_labels
     from reachcli.config import load_config
+    from reachcli.labels import mpc
+    from reachcli.labels.bootstrap import bootstrap_labels
     from reachcli.stages import build_system
 
     torch.set_num_threads(threads)

@@ -39,7 +39,9 @@ def child(case: str, steps: int, threads: int, device: str, system: str = "drone
 
     from reachcli import losses, train
     from reachcli.artifacts import LabelSet
+    from reachcli.checkpoint import TrainState
     from reachcli.config import load_config
+    from reachcli.model import build_model
     from reachcli.stages import build_system
 
     torch.set_num_threads(threads)
@@ -48,14 +50,14 @@ def child(case: str, steps: int, threads: int, device: str, system: str = "drone
     s = build_system(cfg)
     dev = torch.device(device)
     torch.manual_seed(0)
-    model = train.build_model(s, cfg.model, dev)
+    model = build_model(s, cfg.model, dev)
     opt = train.make_optimizer(model, cfg.train.lr)
     g = torch.Generator(device=dev).manual_seed(0)
     n = 20000
     x = s.sample_states(n, torch.Generator().manual_seed(1))
     lab = LabelSet(t=torch.rand(n).numpy() * s.horizon, x=x.numpy(), v=s.boundary(x).numpy())
     labels = train.Labels(lab, dev)
-    state = train.TrainState(phase="curriculum")
+    state = TrainState(phase="curriculum")
     mid = 0.5 * s.horizon  # the curriculum half-way: PDE points over [mid - 10%, T]
     train.train_step(model, opt, cfg, state, labels, mid, g)  # warm-up
     sync(device)

@@ -4,8 +4,9 @@ __version__ = "0.1.0"
 
 
 def load_value_function(path, device="cpu"):
-    """Open a ground-truth file (or, later, a trained checkpoint) as an object with ``value(t, x)``."""
-    from reachcli.valuefn import load_value_function as _load
+    """Open a ground-truth file or a trained checkpoint as a value function: ``value(t, x)``,
+    ``gradient(t, x)`` and ``safe_control(t, x)`` on batched tensors."""
+    from reachcli.load import load_value_function as _load
 
     return _load(path, device=device)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import json
+import math
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -41,6 +42,36 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
             tmp.unlink()
 
 
+def _strict(obj):
+    """JSON-safe: non-finite floats become None (null), tuples lists, numpy scalars Python numbers."""
+    if isinstance(obj, dict):
+        return {str(k): _strict(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_strict(v) for v in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def write_json(path: str | Path, obj) -> Path:
+    """A report as strict JSON (no NaN or Infinity: what JavaScript, jq and dashboards parse), atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(_strict(obj), indent=2, allow_nan=False) + "\n")
+    return Path(path)
+
+
+def read_json(path: str | Path) -> dict:
+    """A report written by :func:`write_json`; a missing or corrupt file is a one-line ReachError."""
+    try:
+        return json.loads(Path(path).read_text())
+    except OSError as e:
+        raise ReachError(f"{path}: cannot read the report ({e.strerror})") from None
+    except ValueError as e:
+        raise ReachError(f"{path}: not a JSON report ({e})") from None
+
+
 def runtime() -> dict:
     """The torch build and its CPU thread count: float sums (hence artifacts) repeat bit for bit only when
     both are the same, so a rerun that differs can be told apart from a bug."""
@@ -62,6 +93,18 @@ def provenance(config, stage: str, parents: list[str | Path] | None = None, **ex
         **runtime(),
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         **extra,
+    }
+
+
+def system_attrs(system) -> dict:
+    """The attributes that tie an artifact to its system (checked by :func:`check_system` when read)."""
+    return {
+        "system_name": system.name,
+        "system_params": system.params(),
+        "state_names": list(system.state_names),
+        "control_names": list(system.control_names),
+        "horizon": float(system.horizon),
+        "mode": system.mode,
     }
 
 

@@ -1,8 +1,11 @@
-"""Configuration: ``pipelines/<case>.yaml`` + ``--profile`` + ``--set key=value`` -> plain dataclasses.
+"""Configuration: ``pipelines/<case>.yaml`` + ``--profile`` + ``--set key=value`` -> validated dataclasses.
 
-A pipeline file holds every stage's parameters at the top level and a ``profiles`` mapping whose
-entries override them (``paper``, ``cpu``, ``smoke``). Unknown keys and values of the wrong type
-are errors that name the key and the file.
+A pipeline file holds what differs from the defaults below at the top level and a ``profiles``
+mapping whose entries override it (``paper``, ``cpu``, ``smoke``). Every key is typed here, once:
+choices are ``Literal``s and counts, rates and fractions carry a :class:`Range`, so an unknown key,
+a value of the wrong type, an unknown choice or a value out of range is refused when the config is
+built, in one line that names the key and the file. Checks that need the system (a time step that
+divides T, state names) are in :func:`check_for_system`.
 """
 
 from __future__ import annotations
@@ -11,41 +14,73 @@ import copy
 import dataclasses
 import hashlib
 import json
+import math
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Union
+from typing import Annotated, Any, Literal, Union
 
 import yaml
 
-from reachcli.errors import ReachError
-from reachcli.model import ModelConfig
+from reachcli.errors import ArgumentError, ReachError
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PIPELINES_DIR = REPO_ROOT / "pipelines"
 
 
+@dataclass(frozen=True)
+class Range:
+    """Bounds of a number: ``gt``/``ge`` below, ``lt``/``le`` above (None: unbounded)."""
+
+    gt: float | None = None
+    ge: float | None = None
+    lt: float | None = None
+    le: float | None = None
+
+    def why(self, v: float) -> str | None:
+        """None when v is inside, else what it must be."""
+        if isinstance(v, float) and math.isnan(v):
+            return "must be a number, not NaN"
+        lo = (self.gt is None or v > self.gt) and (self.ge is None or v >= self.ge)
+        hi = (self.lt is None or v < self.lt) and (self.le is None or v <= self.le)
+        if lo and hi:
+            return None
+        parts = [f"> {self.gt:g}" if self.gt is not None else "", f">= {self.ge:g}" if self.ge is not None else "",
+                 f"< {self.lt:g}" if self.lt is not None else "", f"<= {self.le:g}" if self.le is not None else ""]
+        return "must be " + " and ".join(p for p in parts if p)
+
+
+PosInt = Annotated[int, Range(ge=1)]
+Count = Annotated[int, Range(ge=0)]
+PosFloat = Annotated[float, Range(gt=0)]
+NonNeg = Annotated[float, Range(ge=0)]
+Fraction = Annotated[float, Range(ge=0, le=1)]
+Probability = Annotated[float, Range(gt=0, lt=1)]
+Integrator = Literal["euler", "rk4"]
+
+
+# ---- the sections --------------------------------------------------------------------------------
 @dataclass
 class MPCConfig:
     """Alg. 1: sampling-based MPC labels (names follow the paper: N samples, R iterations, dt)."""
 
-    num_states: int = 300  # |D_MPC|, initial states
-    batch_size: int = 100  # states solved together; one horizon each under per_batch sampling
-    samples: int = 100  # N, perturbed control sequences per iteration
-    iterations: int = 10  # R, sampling iterations
-    dt: float = 0.02  # integration step
-    integrator: str = "euler"  # euler (the paper's) | rk4 (no O(dt) bias in the labels)
-    perturbation: str = "gaussian"  # gaussian | uniform (Remark 3)
-    update: str = "best"  # best | weighted (Remark 3; weighted = MPPI-style softmax mean)
-    temperature: float = 0.1  # softmax temperature of the weighted update
-    noise_std: list[float] | None = None  # per control dimension; None = the system's default
+    num_states: PosInt = 300  # |D_MPC|, initial states
+    batch_size: PosInt = 100  # states solved together; one horizon each under per_batch sampling
+    samples: PosInt = 100  # N, perturbed control sequences per iteration
+    iterations: PosInt = 10  # R, sampling iterations
+    dt: PosFloat = 0.02  # integration step; horizons are ceil(T_b / dt) steps (the reference's)
+    integrator: Integrator = "euler"  # euler (the paper's) | rk4 (no O(dt) bias in the labels)
+    perturbation: Literal["gaussian", "uniform"] = "gaussian"  # Remark 3
+    update: Literal["best", "weighted"] = "best"  # Remark 3; weighted = MPPI-style softmax mean
+    temperature: PosFloat = 0.1  # softmax temperature of the weighted update
+    noise_std: list[NonNeg] | None = None  # per control dimension; None = the system's default
     nominal: list[float] | None = None  # constant nominal control; None = the system's default
-    horizon: float | None = None  # longest MPC horizon T_gen in seconds; None = the system's T
-    time_margin: float = 0.1  # random horizons up to (1 + margin) * T_gen, as the reference
-    horizon_sampling: str = "per_batch"  # per_batch (reference: first batch full) | per_state
-    warm_start_fraction: float = 0.4  # share of R spent on the effective horizon with a terminal V
-    chunk_states: int = 1000  # memory chunk of states within a batch
+    horizon: PosFloat | None = None  # longest MPC horizon T_gen in seconds; None = the system's T
+    time_margin: NonNeg = 0.1  # random horizons up to (1 + margin) * T_gen, as the reference
+    horizon_sampling: Literal["per_batch", "per_state"] = "per_batch"  # per_batch: the reference's (first batch full)
+    warm_start_fraction: Fraction = 0.4  # share of R spent on the effective horizon with a terminal V
+    chunk_states: PosInt = 1000  # memory chunk of states within a batch
 
 
 @dataclass
@@ -53,106 +88,118 @@ class BootstrapConfig:
     """Remark 2: labels along each optimal trajectory, up to its minimum of l."""
 
     keep_initial: bool = False  # also keep initial states whose minimum is at step 0 (paper's text)
-    box_margin: float = 0.01  # drop labels whose state leaves the box by more than this
+    box_margin: NonNeg = 0.01  # drop labels whose state leaves the box by more than this
 
 
 @dataclass
 class GroundTruthConfig:
     """Grid level-set solver of the HJB-VI (WENO5 / Lax-Friedrichs / TVD-RK3)."""
 
-    grid: list[int] = field(default_factory=lambda: [101, 101, 13])  # points per state dimension
-    domain: list[list[float]] | None = None  # per-dimension [low, high]; None = the box of interest
-    scheme: str = "weno5"  # weno5 | eno2 | upwind1
-    dissipation: str = "global"  # global: max over the grid | local: per point (hj_reachability's "global")
-    integrator: str = "tvd_rk3"  # tvd_rk3 | euler
-    cfl: float = 0.75
-    save_every: float = 0.1  # seconds between stored value slices
-    dtype: str = "float32"  # float32 | float64
-    store: str = "box"  # box: keep V only on the grid points covering the box of interest | full
+    grid: list[Annotated[int, Range(ge=2)]] = field(default_factory=lambda: [101, 101, 13])  # points per dimension
+    domain: list[list[float]] | None = None  # per-dimension [low, high]; None = the box (angles: always [-pi, pi))
+    scheme: Literal["weno5", "eno2", "upwind1"] = "weno5"
+    dissipation: Literal["global", "local"] = "global"  # global: max over the grid | local: per point
+    integrator: Literal["tvd_rk3", "euler"] = "tvd_rk3"
+    cfl: Annotated[float, Range(gt=0, le=1)] = 0.75
+    save_every: PosFloat = 0.1  # seconds between stored value slices
+    dtype: Literal["float32", "float64"] = "float32"
+    store: Literal["box", "full"] = "box"  # box: keep V only on the grid points covering the box of interest
     compile: bool = True  # torch.compile the solver step (about 10x faster on a CPU; eager on failure)
-    method: str = "auto"  # auto: decomposition where the system has one, else grid | grid | decomposition
+    method: Literal["auto", "grid", "decomposition"] = "auto"  # auto: decomposition where the system has one
+
+
+@dataclass
+class ModelConfig:
+    """Network shape and scaling (paper: 3 hidden layers of 512; 128 for the drones)."""
+
+    width: PosInt = 128
+    hidden_layers: Count = 3  # H -> H sine layers after the first in -> H layer (the reference's num_hl)
+    omega: PosFloat = 30.0  # sin(omega * (W x + b))
+    output_scale: PosFloat = 50.0  # s; the reference's value_var / 0.02
+    # states the network does not see, so dV/dx there is l's alone: only for states the exact value
+    # provably ignores (the quadrotor's pz and vz: the cylinder is infinite and nothing else reads them)
+    drop_inputs: list[str] = field(default_factory=list)
 
 
 @dataclass
 class TrainConfig:
     """Shared by the training phases: points per step, optimiser, checkpoints (Alg. 2)."""
 
-    pde_points: int = 65000  # N_PDE collocation points per step
-    data_points: int = 10000  # N_MPC labels per step
-    lr: float = 2e-5  # Adam learning rate of pretrain and curriculum
-    loss: str = "l1"  # data loss: l1 (reference) | l2
-    time_margin: float = 0.1  # PDE times reach (1 + margin) x the window below T, as the reference
-    micro_batches: int = 1  # split each step's points into this many chunks (gradient accumulation)
-    checkpoint_every: int = 500  # steps between resumable checkpoints
-    log_every: int = 50  # steps between metrics-log lines
+    pde_points: PosInt = 65000  # N_PDE collocation points per step
+    data_points: PosInt = 10000  # N_MPC labels per step
+    lr: PosFloat = 2e-5  # Adam learning rate of pretrain and curriculum
+    loss: Literal["l1", "l2"] = "l1"  # data loss: l1 (reference) | l2
+    time_margin: NonNeg = 0.1  # PDE times reach (1 + margin) x the window below T, as the reference
+    micro_batches: PosInt = 1  # split each step's points into this many chunks (gradient accumulation)
+    checkpoint_every: PosInt = 500  # steps between resumable checkpoints
+    log_every: PosInt = 50  # steps between metrics-log lines
 
 
 @dataclass
 class PretrainConfig:
     """Supervised fit of V_theta to the labels (Alg. 2 lines 1-4)."""
 
-    steps: int = 20000
+    steps: Count = 20000
 
 
 @dataclass
 class CurriculumConfig:
     """Alg. 2 lines 5-16: the window [t, T] grows from [T, T] to [0, T] over ``steps``."""
 
-    steps: int = 40000  # N_c
+    steps: PosInt = 40000  # N_c
     time_curriculum: bool = True  # false: the full window [0, T] from the first step (ablation)
     use_data: bool = True  # false: residual only (vanilla DeepReach)
     refine: bool = True  # regenerate the labels every refine_every seconds of curriculum
-    refine_every: float = 0.2  # H_R in seconds (the reference: 0.24 for the drones)
-    lambda_init: float = 1.0
-    lambda_cap: float = 1e5
-    lambda_ema: float = 0.9
-    lambda_every: int = 1  # steps between lambda updates (the reference: every step)
-    importance: float = 1.0  # kappa, the MPC importance in lambda's rule
+    refine_every: NonNeg = 0.2  # H_R in seconds (the reference: 0.24 for the drones); 0: never
+    lambda_init: NonNeg = 1.0
+    lambda_cap: PosFloat = 1e5
+    lambda_ema: Fraction = 0.9
+    lambda_every: PosInt = 1  # steps between lambda updates (the reference: every step)
+    importance: NonNeg = 1.0  # kappa, the MPC importance in lambda's rule
 
 
 @dataclass
 class FinetuneConfig:
     """Alg. 2 lines 17-18 at t = 0: false-positive-weighted data loss on learned-policy rollouts (spec 4)."""
 
-    steps: int = 10000
-    lr: float = 1e-6
-    lr_decay: float = 0.9997  # ExponentialLR factor per step, as the reference
-    lambda_fp: float = 100.0
-    num_states: int = 1000  # initial states of the policy rollouts
-    batch_size: int = 100
-    dt: float = 0.005  # rollout step of the policy labels
-    keep_fraction: float = 0.6667  # share kept of the labels with t > 0 (all t = 0 labels are kept)
-    relabel_every: int = 20000  # steps between new policy labels
-    pde_points: int = 0  # collocation points per finetune step (0: train.pde_points, as the reference)
-    boundary_fraction: float = 0.0  # share of the t0 = 0 rollout starts near the learned boundary (0: the reference)
-    boundary_band: float = 0.25  # "near": |V_theta(0, x)| < band, by rejection from uniform states
-    # share of each data batch drawn from the false positives found so far: at every relabel, the labels
-    # the network then calls safe that its rollouts call unsafe join a pool kept over relabels (0: the reference)
-    failure_fraction: float = 0.0
+    steps: Count = 10000
+    lr: PosFloat = 1e-6
+    lr_decay: Annotated[float, Range(gt=0, le=1)] = 0.9997  # ExponentialLR factor per step, as the reference
+    lambda_fp: NonNeg = 100.0
+    lambda_cap: PosFloat = 1e5  # lambda's rule goes on from the curriculum's lambda, with these keys
+    lambda_ema: Fraction = 0.9
+    lambda_every: PosInt = 1
+    importance: NonNeg = 1.0
+    num_states: PosInt = 1000  # initial states of the policy rollouts
+    batch_size: PosInt = 100
+    dt: PosFloat = 0.005  # rollout step of the policy labels; must divide T
+    keep_fraction: Fraction = 0.6667  # share kept of the labels with t > 0 (all t = 0 labels are kept)
+    relabel_every: PosInt = 20000  # steps between new policy labels
+    pde_points: Count = 0  # collocation points per finetune step (0: train.pde_points, as the reference)
+    boundary_fraction: Fraction = 0.0  # share of the t0 = 0 rollout starts near the learned boundary
+    boundary_band: PosFloat = 0.25  # "near": |V_theta(0, x)| < band, by rejection from uniform states
+    # share of each data batch drawn from the false positives found so far (kept over relabels)
+    failure_fraction: Annotated[float, Range(ge=0, lt=1)] = 0.0
 
 
 @dataclass
 class VerifyConfig:
     """Verification and metrics settings (defaults: the paper's eps = 1e-3, beta = 1e-16, M = 5)."""
 
-    method: str = "scenario"  # scenario | conformal
-    epsilon: float = 1e-3
-    beta: float = 1e-16
-    rounds: int = 5  # M
-    dt: float = 0.0025  # rollout step of the learned policy (the reference's)
-    integrator: str = "euler"  # euler (the reference's) | rk4
+    method: Literal["scenario", "conformal"] = "scenario"
+    epsilon: Probability = 1e-3
+    beta: Probability = 1e-16
+    rounds: PosInt = 5  # M
+    dt: PosFloat = 0.0025  # rollout step of the learned policy (the reference's); must divide T
+    integrator: Integrator = "euler"  # euler (the reference's) | rk4
     recheck: bool = True  # re-check the final delta on fresh samples
-    volume_samples: int = 1_000_000  # uniform states for the volumes
-    candidate_batch: int = 100_000  # rejection sampling of states above delta
-    max_candidates: int = 10_000_000
-    conformal_samples: int = 300_000
-    conformal_levels: int = 100
-    chunk: int = 100_000  # states per rollout chunk
-    slices: dict = field(default_factory=dict)  # name -> {state name: value}, e.g. {"K=12": {"K": 12.0}}
-
-
-TRAINING_SECTIONS = ("system", "system_params", "seed", "mpc", "bootstrap", "model", "train", "pretrain",
-                     "curriculum", "finetune")
+    volume_samples: PosInt = 1_000_000  # uniform states for the volumes
+    candidate_batch: PosInt = 100_000  # rejection sampling of states above delta
+    max_candidates: PosInt = 10_000_000
+    conformal_samples: PosInt = 300_000
+    conformal_levels: PosInt = 100
+    chunk: PosInt = 100_000  # states per rollout chunk
+    slices: dict[str, dict[str, float | str]] = field(default_factory=dict)  # name -> {state: value or state}
 
 
 @dataclass
@@ -160,8 +207,8 @@ class Config:
     """A whole pipeline: the system and every stage's parameters."""
 
     system: str = "drone2d"
-    system_params: dict = field(default_factory=dict)
-    seed: int = 0
+    system_params: dict[str, Any] = field(default_factory=dict)
+    seed: Annotated[int, Range(ge=0, le=2**63 - 1)] = 0
     device: str = "cpu"
     mpc: MPCConfig = field(default_factory=MPCConfig)
     bootstrap: BootstrapConfig = field(default_factory=BootstrapConfig)
@@ -184,15 +231,14 @@ class Config:
         blob = json.dumps(data, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
-    def training_digest(self) -> str:
-        """The hash of what a training stage's result depends on: a resumed run must match it (the device,
-        ground-truth and verify settings may change in between)."""
-        return self.digest(TRAINING_SECTIONS)
 
+# ---- building dataclasses from plain data, with type and range checks -----------------------------
+class ConfigError(ReachError):
+    """A bad value at a config key; ``build`` adds the file and the section to the message."""
 
-# ---- building dataclasses from plain data, with type checks -----------------------------------
-def _type_name(tp: Any) -> str:
-    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+    def __init__(self, key: str, why: str) -> None:
+        self.key, self.why = key, why
+        super().__init__(f"config key '{key}' {why}")
 
 
 _SCALARS = {
@@ -203,36 +249,49 @@ _SCALARS = {
 }
 
 
-def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """``value`` as type ``tp`` (ints become floats where a float is asked), or a ConfigError."""
     origin = typing.get_origin(tp)
+    if origin is Annotated:
+        base, *marks = typing.get_args(tp)
+        value = _coerce(value, base, key)
+        for mark in marks:
+            why = mark.why(value) if isinstance(mark, Range) else None
+            if why:
+                raise ConfigError(key, f"{why}, got {value!r}")
+        return value
+    if origin is Literal:
+        choices = typing.get_args(tp)
+        if value not in choices:
+            raise ConfigError(key, f"must be one of {', '.join(map(repr, choices))}, got {value!r}")
+        return value
     if origin in (Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None and type(None) in args:
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None and len(args) < len(typing.get_args(tp)):
             return None
         errors = []
         for arg in args:
-            if arg is type(None):
-                continue
             try:
-                return _coerce(value, arg, key, source)
-            except ReachError as e:
+                return _coerce(value, arg, key)
+            except ConfigError as e:
                 errors.append(e)
         raise errors[0]
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
-            raise ReachError(f"{source}: config key '{key}' must be a mapping, got {value!r}")
-        return build(tp, value, source, prefix=key + ".")
+            raise ConfigError(key, f"must be a mapping, got {value!r}")
+        return build(tp, value, prefix=key + ".")
     if origin is list:
         if not isinstance(value, list | tuple):
-            raise ReachError(f"{source}: config key '{key}' must be a list, got {value!r}")
+            raise ConfigError(key, f"must be a list, got {value!r}")
         (arg,) = typing.get_args(tp) or (Any,)
-        return [_coerce(v, arg, f"{key}[{i}]", source) for i, v in enumerate(value)]
+        return [_coerce(v, arg, f"{key}[{i}]") for i, v in enumerate(value)]
+    if origin is dict or tp is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(key, f"must be a mapping, got {value!r}")
+        kt, vt = typing.get_args(tp) or (Any, Any)
+        return {str(k): _coerce(v, vt, f"{key}.{k}") for k, v in value.items()}
     if tp is Any:
         return value
-    if tp is dict or origin is dict:
-        if not isinstance(value, dict):
-            raise ReachError(f"{source}: config key '{key}' must be a mapping, got {value!r}")
-        return dict(value)
     if tp in _SCALARS:
         if tp is float and isinstance(value, str):  # YAML 1.1 reads 1e5 or 1.0e5 as a string
             try:
@@ -241,20 +300,52 @@ def _coerce(value: Any, tp: Any, key: str, source: str) -> Any:
                 pass
         ok, what = _SCALARS[tp]
         if not ok(value):
-            raise ReachError(f"{source}: config key '{key}' must be {what}, got {value!r}")
+            raise ConfigError(key, f"must be {what}, got {value!r}")
         return float(value) if tp is float else value
-    raise ReachError(f"{source}: config key '{key}' has an unsupported type {_type_name(tp)}")
+    raise ConfigError(key, f"has an unsupported type {tp}")
 
 
-def build(cls: type, data: dict, source: str, prefix: str = "") -> Any:
-    """A dataclass instance from a mapping; unknown keys and wrong types raise ReachError."""
-    hints = typing.get_type_hints(cls)
+def build(cls: type, data: dict, prefix: str = "") -> Any:
+    """A dataclass instance from a mapping; unknown keys, wrong types and values out of range raise."""
+    hints = typing.get_type_hints(cls, include_extras=True)
     names = {f.name for f in dataclasses.fields(cls)}
     for k in data:
         if k not in names:
-            raise ReachError(f"{source}: config key '{prefix}{k}' does not exist")
-    kwargs = {k: _coerce(v, hints[k], prefix + k, source) for k, v in data.items()}
-    return cls(**kwargs)
+            raise ConfigError(f"{prefix}{k}", "does not exist")
+    kwargs = {k: _coerce(v, hints[k], prefix + k) for k, v in data.items()}
+    obj = cls(**kwargs)
+    _check_section(obj, prefix)
+    return obj
+
+
+def _check_section(obj: Any, prefix: str) -> None:
+    """Checks that span keys of one section."""
+    if isinstance(obj, GroundTruthConfig) and obj.domain is not None:
+        if any(len(d) != 2 or not d[0] < d[1] for d in obj.domain):
+            raise ConfigError(f"{prefix}domain", f"needs [low, high] pairs with low < high, got {obj.domain}")
+    if isinstance(obj, Config):
+        dev = obj.device
+        if not (dev == "cpu" or dev == "cuda" or (dev.startswith("cuda:") and dev[5:].isdigit())):
+            raise ConfigError("device", f"must be cpu, cuda or cuda:N, got {dev!r}")
+
+
+def check_for_system(config: Config, system) -> None:
+    """The checks that need the system: rollout steps that divide T, the state names slices and drops use."""
+    big_t = float(system.horizon)
+    for key, dt in (("verify.dt", config.verify.dt), ("finetune.dt", config.finetune.dt)):
+        steps = big_t / dt
+        if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+            raise ConfigError(key, f"= {dt:g} does not divide the horizon T = {big_t:g} ({steps:.4g} steps): "
+                                   "its rollouts must cover exactly [0, T]")
+    names = set(system.state_names)
+    for state in config.model.drop_inputs:
+        if state not in names:
+            raise ConfigError("model.drop_inputs", f"names {state!r}, not a state of {system.name} "
+                                                   f"{list(system.state_names)}")
+    from reachcli import slices
+
+    for name, spec in config.verify.slices.items():
+        slices.resolve(system, spec, f"config key 'verify.slices.{name}'")
 
 
 # ---- files, profiles and overrides ------------------------------------------------------------
@@ -322,7 +413,7 @@ def load_config(
     if path is None and system is not None:
         path = default_config_path(system)
     data: dict = {}
-    source = str(path) if path is not None else "defaults"
+    source = str(path) if path is not None else f"the defaults of system {system!r}"
     if path is not None:
         data = read_yaml(Path(path))
     profiles = data.pop("profiles", {}) or {}
@@ -344,4 +435,10 @@ def load_config(
         data["seed"] = seed
     if device is not None:
         data["device"] = device
-    return build(Config, data, source)
+    try:
+        return build(Config, data)
+    except ConfigError as e:
+        given = {"system": system, "seed": seed, "device": device}
+        if given.get(e.key) is not None:  # the bad value is an argument, not the file's
+            raise ArgumentError(e.key, f"{given[e.key]!r}: {e.why.split(', got')[0]}") from None
+        raise ReachError(f"{source}: {e}") from None

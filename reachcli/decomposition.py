@@ -18,19 +18,13 @@ import torch
 from reachcli import groundtruth as gt
 from reachcli.config import GroundTruthConfig
 from reachcli.errors import ReachError
-from reachcli.valuefn import GridValueFunction
+from reachcli.valuefn import ValueFunction, locate
 from systems.base import System
-
-
-def decomposition_of(system: System) -> dict | None:
-    """The system's decomposition ``{subsystem, pairs, combine}``, or None if it has none."""
-    fn = getattr(system, "decomposition", None)
-    return fn() if callable(fn) else None
 
 
 def solve_pairs(system: System, cfg: GroundTruthConfig, device, dtype, on_step=None):
     """W on the pair grid at every stored time: ``(axes, times, W, stats, decomposition)``."""
-    dec = decomposition_of(system)
+    dec = system.decomposition()
     if dec is None:
         raise ReachError(f"ground-truth: {system.name} has no decomposition (use ground_truth.method: grid)")
     sub = dec["subsystem"]
@@ -42,12 +36,12 @@ def solve_pairs(system: System, cfg: GroundTruthConfig, device, dtype, on_step=N
     return axes, times, values, stats, dec
 
 
-class DecomposedValueFunction:
+class DecomposedValueFunction(ValueFunction):
     """V(x, t) = min over tau <= T - t of combine_i W(tau, x_a, x_b) from a pair grid ``W [K, n0, n1]``."""
 
     def __init__(self, system: System, axes, times, values, attrs: dict | None = None, device="cpu",
                  chunk: int = 8192, dtype=torch.float32) -> None:
-        dec = decomposition_of(system)
+        dec = system.decomposition()
         if dec is None:
             raise ReachError(f"{system.name} has no decomposition; this ground-truth file does not fit it")
         self.system, self.attrs, self.chunk = system, attrs or {}, chunk
@@ -66,6 +60,7 @@ class DecomposedValueFunction:
         # cells x times: one contiguous gather per grid corner fetches W at every tau
         self.w = w.reshape(len(self.tau), -1).T.contiguous()  # [n0 * n1, K]
         self.axes = [torch.as_tensor(a, dtype=torch.float64, device=self.device) for a in axes]
+        self.periodic = [i in dec["subsystem"].angle_dims for i in range(2)]
 
     def _sums(self, x: torch.Tensor) -> torch.Tensor:
         """combine_i W(tau_k, x_a, x_b) at every stored tau: ``[B, K]``.
@@ -75,17 +70,16 @@ class DecomposedValueFunction:
         """
         a = x[:, self.pairs[:, 0]]  # [B, P]
         b = x[:, self.pairs[:, 1]]
-        i0, wi = GridValueFunction._locate(a, self.axes[0])
-        j0, wj = GridValueFunction._locate(b, self.axes[1])
+        i0, i1, wi = locate(a, self.axes[0], self.periodic[0])
+        j0, j1, wj = locate(b, self.axes[1], self.periodic[1])
         n1 = self.shape[1]
-        base = i0 * n1 + j0
         dt = self.w.dtype
         wi, wj = wi.to(dt), wj.to(dt)
-        offs = (0, 1, n1, n1 + 1)
+        corners = (i0 * n1 + j0, i0 * n1 + j1, i1 * n1 + j0, i1 * n1 + j1)
         wts = ((1 - wi) * (1 - wj), (1 - wi) * wj, wi * (1 - wj), wi * wj)
         if self.combine == "sum" and not x.requires_grad:
-            nb, npair = base.shape
-            cols = torch.stack([base + o for o in offs], -1).reshape(-1)
+            nb, npair = a.shape
+            cols = torch.stack(corners, -1).reshape(-1)
             vals = torch.stack(wts, -1).reshape(-1)
             crow = torch.arange(0, nb * 4 * npair + 1, 4 * npair, device=x.device)
             with warnings.catch_warnings():
@@ -93,8 +87,8 @@ class DecomposedValueFunction:
                 mat = torch.sparse_csr_tensor(crow, cols, vals, size=(nb, self.w.shape[0]), check_invariants=False)
                 return mat @ self.w
         v = None
-        for off, wt in zip(offs, wts, strict=True):
-            term = torch.index_select(self.w, 0, (base + off).reshape(-1)).reshape(*base.shape, -1) * wt.unsqueeze(-1)
+        for idx, wt in zip(corners, wts, strict=True):
+            term = torch.index_select(self.w, 0, idx.reshape(-1)).reshape(*idx.shape, -1) * wt.unsqueeze(-1)
             v = term if v is None else v + term  # [B, P, K]
         return v.sum(1) if self.combine == "sum" else v.amax(1)
 
@@ -111,22 +105,9 @@ class DecomposedValueFunction:
         return torch.minimum(best, end)
 
     def value(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        t = torch.as_tensor(t, device=self.device).reshape(-1).to(torch.float64)
-        x = torch.as_tensor(x, device=self.device)
-        n = self.system.state_dim
-        if x.ndim != 2 or x.shape[1] != n or t.shape[0] != x.shape[0]:
-            raise ValueError(f"value(t, x) needs t [B] and x [B, {n}]; got {tuple(t.shape)}, {tuple(x.shape)}")
+        t, x = self._check(t, x, self.system.state_dim)
+        t = t.to(torch.float64)
         xd = x.to(torch.float64)
         outs = [self._value(t[i:i + self.chunk], xd[i:i + self.chunk]) for i in range(0, x.shape[0], self.chunk)]
         out = torch.cat(outs) if outs else torch.zeros(0, dtype=torch.float64, device=self.device)
         return out.to(x.dtype if x.is_floating_point() else torch.float32)
-
-    def gradient(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """Spatial gradient of the interpolant at the minimising tau (piecewise constant within a cell)."""
-        with torch.enable_grad():
-            xg = torch.as_tensor(x, device=self.device).detach().to(torch.float64).requires_grad_(True)
-            (g,) = torch.autograd.grad(self.value(t, xg).sum(), xg)
-        return g.to(torch.as_tensor(x).dtype)
-
-    def safe_control(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        return self.system.optimal_control(x, self.gradient(t, x))

@@ -6,7 +6,8 @@ direction differs). H_LF is the Lax-Friedrichs numerical Hamiltonian
 H(x, (p- + p+)/2) + sum_i alpha_i (p+_i - p-_i) / 2 with alpha_i >= max_u |f_i(x, u)|, the one-sided
 derivatives p-/p+ come from an upwind WENO5 (or ENO2 / first-order) scheme, the time steps are
 CFL-limited and integrated by the third-order TVD Runge-Kutta scheme. Pure functions, as in
-``hj_reachability``; boundaries are linear extrapolation "away from zero" (its default too).
+``hj_reachability``; boundaries are linear extrapolation "away from zero" (its default too), except
+along the system's angles, whose axes are periodic: [-pi, pi) without the duplicate end point.
 """
 
 from __future__ import annotations
@@ -29,9 +30,10 @@ WENO_EPS = 1e-6
 # ---- grids -------------------------------------------------------------------------------------
 @dataclass
 class Grid:
-    """A tensor grid: per-dimension coordinate vectors; states as ``[*shape, d]`` on demand."""
+    """A tensor grid: per-dimension coordinate vectors (periodic ones wrap); states as ``[*shape, d]`` on demand."""
 
     axes: list[torch.Tensor]
+    periodic: tuple[bool, ...] = ()
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -46,7 +48,8 @@ class Grid:
 
 
 def make_grid(system: System, cfg: GroundTruthConfig, device, dtype) -> Grid:
-    """Uniform grid over ``cfg.domain`` (default: the system's box), ``cfg.grid`` points per dimension."""
+    """Uniform grid over ``cfg.domain`` (default: the system's box), ``cfg.grid`` points per dimension; an angle's
+    axis is always the periodic [-pi, pi)."""
     n = system.state_dim
     if n > 4:
         raise ReachError(f"ground-truth: {system.name} has {n} dimensions; the grid solver handles up to 4")
@@ -57,11 +60,20 @@ def make_grid(system: System, cfg: GroundTruthConfig, device, dtype) -> Grid:
         raise ReachError(f"config key 'ground_truth.domain' needs {n} [low, high] pairs with low < high")
     if any(k < 2 for k in cfg.grid):
         raise ReachError("config key 'ground_truth.grid' needs at least 2 points per dimension")
-    axes = [torch.linspace(lo, hi, k, dtype=dtype, device=device) for (lo, hi), k in zip(domain, cfg.grid, strict=True)]
-    return Grid(axes)
+    periodic = tuple(i in system.angle_dims for i in range(n))
+    axes = [torch.linspace(-math.pi, math.pi, k + 1, dtype=dtype, device=device)[:-1] if per else
+            torch.linspace(lo, hi, k, dtype=dtype, device=device)
+            for (lo, hi), k, per in zip(domain, cfg.grid, periodic, strict=True)]
+    return Grid(axes, periodic)
 
 
 # ---- upwind first derivatives ------------------------------------------------------------------
+def pad_periodic(v: torch.Tensor, axis: int, width: int) -> torch.Tensor:
+    """Ghost cells of a periodic axis: the other end's values."""
+    n = v.shape[axis]
+    return torch.cat([v.narrow(axis, n - width, width), v, v.narrow(axis, 0, width)], axis)
+
+
 def pad_extrapolate(v: torch.Tensor, axis: int, width: int) -> torch.Tensor:
     """Ghost cells by linear extrapolation whose slope points away from zero (keeps the boundary sign)."""
     n = v.shape[axis]
@@ -78,10 +90,11 @@ def pad_extrapolate(v: torch.Tensor, axis: int, width: int) -> torch.Tensor:
     return torch.cat([lo, v, hi], axis)
 
 
-def upwind_derivatives(v: torch.Tensor, axis: int, dx: float, scheme: str) -> tuple[torch.Tensor, torch.Tensor]:
+def upwind_derivatives(v: torch.Tensor, axis: int, dx: float, scheme: str,
+                       periodic: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """Left- and right-biased first derivatives of ``v`` along ``axis``."""
     width = {"upwind1": 1, "eno2": 2, "weno5": 3}[scheme]
-    p = pad_extrapolate(v, axis, width)
+    p = (pad_periodic if periodic else pad_extrapolate)(v, axis, width)
     n = v.shape[axis]
     d = (p.narrow(axis, 1, p.shape[axis] - 1) - p.narrow(axis, 0, p.shape[axis] - 1)) / dx  # len n + 2w - 1
 
@@ -126,13 +139,13 @@ def dissipation(system: System, states: torch.Tensor, mode: str) -> torch.Tensor
 
 def hamiltonian_rate(
     system: System, states: torch.Tensor, v: torch.Tensor, spacings: list[float], alpha: torch.Tensor,
-    scheme: str, active: list[int],
+    scheme: str, active: list[int], periodic: tuple[bool, ...] = (),
 ) -> torch.Tensor:
     """dV/ds = H(x, (p- + p+)/2) + sum_i alpha_i (p+_i - p-_i)/2 (s = time-to-go)."""
     p_mean = torch.zeros_like(states)
     diss = torch.zeros_like(v)
     for i in active:
-        left, right = upwind_derivatives(v, i, spacings[i], scheme)
+        left, right = upwind_derivatives(v, i, spacings[i], scheme, bool(periodic and periodic[i]))
         p_mean[..., i] = 0.5 * (left + right)
         a = alpha[..., i]
         diss = diss + 0.5 * a * (right - left)
@@ -147,10 +160,14 @@ def max_step(alpha: torch.Tensor, spacings: list[float], cfl: float) -> float:
 
 
 def crop_to_box(system: System, axes: list[np.ndarray], values: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
-    """Keep the grid points that cover the box of interest (one extra point each side, where there is one)."""
+    """Keep the grid points that cover the box (one extra point each side, where there is one); angles whole."""
     sb = system.state_bounds.numpy()
     slices, new_axes = [slice(None)], []
     for i, a in enumerate(axes):
+        if i in system.angle_dims:
+            slices.append(slice(None))
+            new_axes.append(a)
+            continue
         lo = max(int(np.searchsorted(a, sb[i, 0], side="right")) - 2, 0)
         hi = min(int(np.searchsorted(a, sb[i, 1], side="left")) + 2, len(a))
         slices.append(slice(lo, hi))
@@ -192,14 +209,6 @@ def solve(
     ``obstacle=False`` drops the min with l: the value of the terminal cost alone (used by
     decompositions that need the value of reaching the target exactly at a time).
     """
-    if cfg.scheme not in ("weno5", "eno2", "upwind1"):
-        raise ReachError(f"config key 'ground_truth.scheme' must be weno5, eno2 or upwind1, got {cfg.scheme!r}")
-    if cfg.dissipation not in ("global", "local"):
-        raise ReachError("config key 'ground_truth.dissipation' must be global or local")
-    if cfg.integrator not in ("tvd_rk3", "euler"):
-        raise ReachError("config key 'ground_truth.integrator' must be tvd_rk3 or euler")
-    if not 0 < cfg.cfl <= 1:
-        raise ReachError("config key 'ground_truth.cfl' must be in (0, 1]")
     states = grid.states()
     target = system.boundary(states)
     alpha = dissipation(system, states, cfg.dissipation)
@@ -215,7 +224,7 @@ def solve(
     save_s = np.linspace(0.0, big_t, n_save + 1)  # time-to-go of stored slices
 
     def rate(v: torch.Tensor) -> torch.Tensor:
-        return hamiltonian_rate(system, states, v, spacings, alpha, cfg.scheme, active)
+        return hamiltonian_rate(system, states, v, spacings, alpha, cfg.scheme, active, grid.periodic)
 
     def step(v: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
         if cfg.integrator == "euler":

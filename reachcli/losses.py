@@ -28,18 +28,11 @@ def pde_loss(residual: torch.Tensor) -> torch.Tensor:
     return residual.abs().mean()
 
 
-def false_positives(system: System, v: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Points the network calls safe (avoid: V >= 0; reach: V <= 0) that the label calls unsafe."""
-    if system.mode == "avoid":
-        return (target < 0) & (v >= 0)
-    return (target > 0) & (v <= 0)
-
-
 def finetune_loss(system: System, v: torch.Tensor, target: torch.Tensor, lambda_fp: float = 100.0,
                   kind: str = "l1") -> torch.Tensor:
     """Eq. 13 as the reference runs it: |V - V_hat| everywhere plus lambda_FP |V - V_hat| |V| on false positives."""
     err = (v - target).abs() if kind == "l1" else (v - target) ** 2
-    fp = false_positives(system, v, target)
+    fp = system.false_positive(v, target)
     return (err + lambda_fp * torch.where(fp, err * v.abs(), torch.zeros_like(err))).mean()
 
 

@@ -9,25 +9,14 @@ value_var / 0.02).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 
 import torch
 from torch import nn
 
+from reachcli.config import ModelConfig
+from reachcli.errors import ReachError
 from systems.base import System
-
-
-@dataclass
-class ModelConfig:
-    """Network shape and scaling (paper: 3 hidden layers of 512; 128 for the drones)."""
-
-    width: int = 128
-    hidden_layers: int = 3  # H -> H sine layers after the first in -> H layer (the reference's num_hl)
-    omega: float = 30.0  # sin(omega * (W x + b))
-    output_scale: float = 50.0  # s; the reference's value_var / 0.02
-    # states the network does not see, so dV/dx there is l's alone: only for states the exact value
-    # provably ignores (the quadrotor's pz and vz: the cylinder is infinite and nothing else reads them)
-    drop_inputs: list[str] = field(default_factory=list)
 
 
 class SineLayer(nn.Module):
@@ -147,3 +136,12 @@ class ValueNetwork(nn.Module):
 
     def config_dict(self) -> dict:
         return asdict(self.cfg)
+
+
+def build_model(system: System, model_cfg: ModelConfig | dict, device) -> ValueNetwork:
+    """The network of a config (or of a checkpoint's ``model_config``) on ``device``."""
+    cfg = model_cfg if isinstance(model_cfg, ModelConfig) else ModelConfig(**model_cfg)
+    try:
+        return ValueNetwork(system, cfg).to(device)
+    except ValueError as e:
+        raise ReachError(str(e)) from None

@@ -17,15 +17,12 @@ from matplotlib.lines import Line2D  # noqa: E402
 
 from reachcli import slices  # noqa: E402
 from reachcli.artifacts import atomic_path  # noqa: E402
-from reachcli.verify import policy_step  # noqa: E402
+from reachcli.rollout import policy_rollout  # noqa: E402
 from systems.base import System  # noqa: E402
 
-UNITS = {"z": "m", "vz": "m/s", "K": "", "x": "m", "y": "m", "px": "m", "py": "m", "pz": "m", "vx": "m/s",
-         "vy": "m/s", "v": "m/s", "theta": "rad", "omega": "rad/s"}
 
-
-def _label(name: str) -> str:
-    unit = UNITS.get(name, "")
+def _label(system: System, name: str) -> str:
+    unit = system.unit(name)
     return f"{name} [{unit}]" if unit else name
 
 
@@ -41,29 +38,14 @@ def slice_grid(system: System, xdim: int, ydim: int, spec: dict, n: int = 201) -
     return xs, ys, states
 
 
-def policy_rollouts(system: System, vf, x0: torch.Tensor, t0: float, dt: float, integrator: str = "rk4") -> tuple:
-    """States ``[steps + 1, K, n]`` of the learned safe policy from ``x0`` over [t0, T], and min l so far.
-
-    Each step is verify's (`verify.policy_step`: the network at the box-clipped state), so a drawn
-    trajectory is the one verification counted.
-    """
-    steps = max(1, int(round((float(system.horizon) - t0) / dt)))
-    x = x0.clone()
-    path, cost = [x], system.boundary(x)
-    for k in range(steps):
-        x = policy_step(system, vf, t0 + k * dt, x, dt, integrator)
-        path.append(x)
-        cost = torch.minimum(cost, system.boundary(x))
-    return torch.stack(path).detach().cpu().numpy(), cost.detach().cpu().numpy()
-
-
 def plot_slice(system: System, vf, out: str | Path, xdim: str, ydim: str, spec: dict,
                delta: float | None = None, truth=None, labels=None, title: str = "", t: float = 0.0,
-               rollouts: int = 0, rollout_dt: float = 0.01) -> Path:
+               rollouts: int = 0, rollout_dt: float = 0.0025, integrator: str = "euler") -> Path:
     """Heat map of V(x, t) with the learned BRT boundary (dashed), the verified set (solid) and the truth.
 
     ``rollouts`` > 0 draws that many trajectories of the learned safe policy, started on the slice
-    inside the verified set (the learned set without a delta), projected onto the two axes.
+    inside the verified set (the learned set without a delta), projected onto the two axes; each is
+    verify's closed loop (:func:`reachcli.rollout.policy_rollout` at the verify's dt and integrator).
     """
     i, j = system.state_names.index(xdim), system.state_names.index(ydim)
     xs, ys, states = slice_grid(system, i, j, spec)
@@ -71,15 +53,15 @@ def plot_slice(system: System, vf, out: str | Path, xdim: str, ydim: str, spec: 
     v = vf.value(tt, states).detach().cpu().numpy().reshape(len(ys), len(xs))
     fig, ax = plt.subplots(figsize=(6.4, 5.0), constrained_layout=True)
     lim = max(abs(float(np.nanmin(v))), abs(float(np.nanmax(v))), 1e-6)
-    cmap = "RdBu" if system.mode == "avoid" else "RdBu_r"
+    cmap = "RdBu" if system.sign > 0 else "RdBu_r"  # blue is the good side
     im = ax.pcolormesh(xs, ys, v, cmap=cmap, vmin=-lim, vmax=lim, shading="auto")
     fig.colorbar(im, ax=ax, label=f"learned V(x, t={t:g})")
-    kind = "BRT" if system.mode == "avoid" else "BRS"
+    kind = "BRT" if system.good_set == "safe" else "BRS"
     handles = []
     if np.nanmin(v) < 0 < np.nanmax(v):
         ax.contour(xs, ys, v, levels=[0.0], colors="k", linestyles="--", linewidths=1.5)
     handles.append(Line2D([], [], color="k", ls="--", label=f"learned {kind} boundary (V = 0)"))
-    verified = "verified safe set" if system.mode == "avoid" else "verified reachable set"
+    verified = f"verified {system.good_set} set"
     has_delta = delta is not None and math.isfinite(delta)
     if has_delta and np.nanmin(v) < delta < np.nanmax(v):
         ax.contour(xs, ys, v, levels=[delta], colors="k", linestyles="-", linewidths=2.0)
@@ -91,18 +73,18 @@ def plot_slice(system: System, vf, out: str | Path, xdim: str, ydim: str, spec: 
         handles.append(Line2D([], [], color="gold", lw=2, label=f"ground-truth {kind} boundary"))
     if rollouts > 0:
         level = delta if has_delta else 0.0
-        inside = (system.sign * (v.ravel() - level)) > 0
-        cand = np.flatnonzero(inside)
+        cand = np.flatnonzero(system.in_set(torch.as_tensor(v.ravel()), level).numpy())
         if cand.size:
             pick = cand[np.linspace(0, cand.size - 1, min(rollouts, cand.size)).round().astype(int)]
-            path, cost = policy_rollouts(system, vf, states[pick], t, rollout_dt)
-            bad = cost <= 0 if system.mode == "avoid" else cost > 0
+            cost, path = policy_rollout(system, vf, states[pick], t, rollout_dt, integrator, keep_path=True)
+            bad = system.is_violation(cost).cpu().numpy()
+            path = path.detach().cpu().numpy()
             for k in range(path.shape[1]):
                 ax.plot(path[:, k, i], path[:, k, j], color="crimson" if bad[k] else "seagreen", lw=1.0)
                 ax.plot(path[0, k, i], path[0, k, j], "o", color="k", ms=3)
             handles.append(Line2D([], [], color="seagreen", lw=1,
                                   label=f"safe-policy rollouts ({int((~bad).sum())} ok, {int(bad.sum())} violate)"))
-    circles = getattr(system, "obstacles_2d", lambda a, b: [])(xdim, ydim)
+    circles = system.obstacles_2d(xdim, ydim)
     for cx, cy, r in circles:
         ax.add_patch(plt.Circle((cx, cy), r, facecolor="0.35", edgecolor="k", alpha=0.8, zorder=3))
     if circles:
@@ -123,8 +105,8 @@ def plot_slice(system: System, vf, out: str | Path, xdim: str, ydim: str, spec: 
             handles.append(Line2D([], [], marker="o", ls="", color="0.5", label=f"labels near the slice ({near.sum()})",
                                   markersize=4))
     fixed_txt = slices.describe(spec) if len(spec) <= 4 else f"{len(spec)} states set"
-    ax.set_xlabel(_label(xdim))
-    ax.set_ylabel(_label(ydim))
+    ax.set_xlabel(_label(system, xdim))
+    ax.set_ylabel(_label(system, ydim))
     ax.set_title(title or f"{system.name}: V at t = {t:g}" + (f", {fixed_txt}" if fixed_txt else ""))
     ax.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.85)
     return _save(fig, out)

@@ -13,36 +13,21 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from reachcli import losses
-from reachcli.artifacts import LabelSet, atomic_path, runtime
+from reachcli.artifacts import LabelSet
+from reachcli.checkpoint import TrainState, save_checkpoint
 from reachcli.config import Config
 from reachcli.errors import ReachError
-from reachcli.model import ModelConfig, ValueNetwork
+from reachcli.model import ValueNetwork
+from reachcli.pipeline import stage_digest
 from reachcli.progress import bar
 from systems.base import System
-
-FORMAT = 1
-
-
-@dataclass
-class TrainState:
-    """What a step needs besides the config; saved whole in every checkpoint."""
-
-    phase: str
-    step: int = 0  # steps done in this phase
-    lam: float = 1.0
-    refinements: int = 0  # refinements done (or, with pending_refine, handed to a refine job)
-    pending_refine: bool = False  # the segment stopped where a refinement is due; its labels come next
-    labels_path: str = ""  # the label set in use
-    history: list = field(default_factory=list)  # (phase, steps) of the phases before this one
-    seconds: float = 0.0  # wall time spent in this phase's steps, over all resumes
-    parents: list = field(default_factory=list)  # the artifacts this phase started from
 
 
 class Labels:
@@ -123,70 +108,6 @@ def refine_steps(config: Config, big_t: float) -> list[int]:
     return sorted(set(out))
 
 
-# ---- checkpoints ------------------------------------------------------------------------------
-def save_checkpoint(path: str | Path, model: ValueNetwork, opt: torch.optim.Optimizer, sched, state: TrainState,
-                    gen: torch.Generator, config: Config, system: System) -> Path:
-    """Plain data only (loadable with ``weights_only=True``), written atomically."""
-    payload = {
-        "format": FORMAT,
-        "kind": "checkpoint",
-        "model": model.state_dict(),
-        "model_config": model.config_dict(),
-        "optimizer": opt.state_dict(),
-        "scheduler": sched.state_dict() if sched is not None else None,
-        "phase": state.phase,
-        "step": state.step,
-        "lambda": state.lam,
-        "refinements": state.refinements,
-        "pending_refine": state.pending_refine,
-        "labels_path": state.labels_path,
-        "history": state.history,
-        "seconds": state.seconds,
-        "parents": state.parents,
-        "rng": gen.get_state(),
-        "rng_device": str(gen.device),
-        "system": config.system,
-        "system_name": system.name,
-        "system_params": system.params(),
-        "state_names": list(system.state_names),
-        "horizon": float(system.horizon),
-        "mode": system.mode,
-        "normalization": {"mid": model.x_mid.cpu(), "half": model.x_half.cpu()},
-        "config": config.to_dict(),
-        "config_digest": config.digest(),
-        "training_digest": config.training_digest(),
-        "seed": config.seed,
-        **runtime(),
-    }
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
-    return Path(path)
-
-
-def load_checkpoint(path: str | Path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise ReachError(f"{path}: no such checkpoint")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - truncated, foreign or unsafe pickle
-        why = str(e).splitlines()[0][:120] if str(e) else ""
-        raise ReachError(f"{path}: not a readable checkpoint ({type(e).__name__}: {why})") from e
-    if not isinstance(ck, dict) or ck.get("kind") != "checkpoint":
-        raise ReachError(f"{path}: not a reach checkpoint")
-    if ck.get("format") != FORMAT:
-        raise ReachError(f"{path}: checkpoint format {ck.get('format')} (this version reads {FORMAT})")
-    return ck
-
-
-def build_model(system: System, model_cfg: ModelConfig | dict, device) -> ValueNetwork:
-    cfg = model_cfg if isinstance(model_cfg, ModelConfig) else ModelConfig(**model_cfg)
-    try:
-        return ValueNetwork(system, cfg).to(device)
-    except ValueError as e:
-        raise ReachError(str(e)) from None
-
-
 # ---- one phase --------------------------------------------------------------------------------
 def sample_pde(system: System, n: int, t_lo: float, margin: float, g: torch.Generator, device):
     """Collocation points: x uniform in the box, t uniform in [T - (1 + margin)(T - t_lo), T]."""
@@ -243,19 +164,19 @@ def train_step(model: ValueNetwork, opt: torch.optim.Optimizer, config: Config, 
             v_d = model(t_d, x_d)
             if phase == "finetune":
                 ld = losses.finetune_loss(system, v_d, y_d, config.finetune.lambda_fp, tc.loss) / k
-                totals["fp"] += float(losses.false_positives(system, v_d, y_d).float().mean()) / k
+                totals["fp"] += float(system.false_positive(v_d, y_d).float().mean()) / k
             else:
                 ld = losses.data_loss(v_d, y_d, tc.loss) / k
             for acc, gr in zip(g_data, torch.autograd.grad(ld, params, allow_unused=True), strict=True):
                 if gr is not None:
                     acc.add_(gr)
             totals["data"] += float(ld.detach())
-    lambda_due = state.step % max(1, config.curriculum.lambda_every) == 0
-    if use_pde and batch is not None and lambda_due and totals["data"] > 1e-8:
+    rule = config.finetune if phase == "finetune" else config.curriculum  # each phase's lambda keys
+    if use_pde and batch is not None and state.step % rule.lambda_every == 0 and totals["data"] > 1e-8:
         mean_pde = float(torch.cat([a.abs().reshape(-1) for a in g_pde]).mean())
         mean_data = float(torch.cat([a.abs().reshape(-1) for a in g_data]).mean())
-        cc = config.curriculum
-        state.lam = losses.update_lambda(state.lam, mean_pde, mean_data, cc.importance, cc.lambda_cap, cc.lambda_ema)
+        state.lam = losses.update_lambda(state.lam, mean_pde, mean_data, rule.importance, rule.lambda_cap,
+                                         rule.lambda_ema)
     lam = state.lam if (use_pde and batch is not None) else 1.0
     for p, a, b in zip(params, g_pde, g_data, strict=True):
         p.grad = a + lam * b if use_pde else b
@@ -309,6 +230,7 @@ def run_phase(
     """
     tc = config.train
     big_t = float(system.horizon)
+    digest = stage_digest(config, state.phase)
     due = set(refine_steps(config, big_t)) if state.phase == "curriculum" else set()
     start = time.perf_counter()
     first = state.step
@@ -347,7 +269,7 @@ def run_phase(
                 pb.update(state.step, loss=f"{res.loss:.4g}", pde=f"{res.pde:.3g}", data=f"{res.data:.3g}",
                           lam=f"{res.lam:.3g}", t=f"{t_now:.3f}", steps_s=f"{rate:.1f}")
             if state.step % tc.checkpoint_every == 0 or refined or state.step == end_step:
-                save_checkpoint(partial, model, opt, sched, state, gen, config, system)
+                save_checkpoint(partial, model, opt, sched, state, gen, config, system, digest)
     if first >= end_step:  # nothing to do (zero steps): the output is the input's state
-        save_checkpoint(partial, model, opt, sched, state, gen, config, system)
+        save_checkpoint(partial, model, opt, sched, state, gen, config, system, digest)
     return state, labels

@@ -1,25 +1,31 @@
 """Verification (paper Sec. III-C, spec 7): a correction delta so that the super-delta level set is safe.
 
-``scenario`` (the paper's numbers): N = ceil((2/eps)(ln(1/beta) + 1)) states uniform in the box
-with V(x, 0) > delta are rolled out under the learned safe policy with the true dynamics; delta
-rises to the largest V among violators and the round repeats (at most M times). Unlike the
-reference, the final delta is re-checked on fresh samples and the report says whether the
-guarantee holds. ``conformal``: the Lin & Bansal trade-off curve eps(delta) at confidence 1 - beta,
-from one set of uniform rollouts, and the delta chosen for a requested eps.
+``scenario`` (the paper's numbers): N = ceil((2/eps)(ln(1/beta) + 1)) states uniform in the verified
+set S_delta (the whole box in round 1) are rolled out under the learned safe policy with the true
+dynamics; delta rises to the largest V among violators and the round repeats (at most M times).
+Unlike the reference, the final delta is re-checked on fresh samples. ``conformal``: the Lin & Bansal
+trade-off curve eps(delta) at confidence 1 - beta from one batch of uniform rollouts, and the
+smallest delta whose eps meets the requested one. Both bound P(violation | x in S_delta).
+
+The outcome is a :class:`Verified` set: ``level`` (S_delta for a number delta), ``whole_box`` (no
+rollout of the box failed) or ``empty`` (no level is safe enough).
 """
 
 from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from reachcli import slices
 from reachcli.config import VerifyConfig
-from reachcli.mpc import clip_to_box, step
+from reachcli.rollout import rollout_costs
 from systems.base import System
+
+SETS = ("level", "whole_box", "empty")
 
 
 def scenario_count(epsilon: float, beta: float) -> int:
@@ -45,11 +51,9 @@ def epsilon_bound(k: int, n: int, beta: float) -> float:
     """The eps with P(Binomial(n, eps) <= k) = beta, i.e. 1 - eps = BetaInv(beta; n - k, k + 1).
 
     With confidence 1 - beta, a set whose n samples showed k violations violates with probability
-    at most eps (Lin & Bansal; Clopper-Pearson). k = 0 gives 1 - beta^(1/n).
+    at most eps (Lin & Bansal; Clopper-Pearson). k = 0 gives 1 - beta^(1/n); n = 0 gives 1.
     """
-    if n <= 0:
-        return 1.0
-    if k >= n:
+    if n <= 0 or k >= n:
         return 1.0
     lo, hi = 0.0, 1.0
     for _ in range(200):
@@ -63,50 +67,44 @@ def epsilon_bound(k: int, n: int, beta: float) -> float:
     return hi
 
 
-# ---- rollouts under the learned policy ------------------------------------------------------------
-def policy_step(system: System, vf, t: float, x: torch.Tensor, dt: float, method: str = "euler") -> torch.Tensor:
-    """One step of the learned safe policy as verify rolls it: the network at the box-clipped state."""
-    tt = torch.full((x.shape[0],), t, dtype=x.dtype, device=x.device)
-    u = system.clamp_control(x, vf.safe_control(tt, clip_to_box(system, x)).to(x.dtype))
-    return step(system, x, u, dt, method)
+# ---- the verified set -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Verified:
+    """What verification certified: ``kind`` in SETS and, for ``level``, the delta of S_delta."""
+
+    kind: str
+    delta: float | None = None
+
+    def level(self, system: System) -> float:
+        """The level whose (strict) super- or sub-level set is this set: +-inf for the whole box and for none."""
+        if self.kind == "level":
+            return float(self.delta)
+        whole = -system.sign * math.inf  # every finite V is above it (avoid) or below it (reach)
+        return whole if self.kind == "whole_box" else -whole
+
+    def contains(self, system: System, v: torch.Tensor) -> torch.Tensor:
+        return system.in_set(v, self.level(system))
 
 
-def rollout_costs(system: System, vf, x0: torch.Tensor, dt: float, chunk: int = 100_000,
-                  method: str = "euler") -> torch.Tensor:
-    """min_k l(x_k) along the learned safe policy from t = 0 to T (forward Euler, dt); network at the
-    box-clipped state, dynamics on the true one."""
-    big_t = float(system.horizon)
-    steps = int(round(big_t / dt))
-    out = []
-    for i in range(0, x0.shape[0], chunk):
-        x = x0[i:i + chunk]
-        cost = system.boundary(x)
-        for k in range(steps):
-            x = policy_step(system, vf, k * dt, x, dt, method)
-            cost = torch.minimum(cost, system.boundary(x))
-        out.append(cost)
-    return torch.cat(out) if out else torch.zeros(0, device=x0.device)
+def _unbounded(system: System, level: float) -> bool:
+    """True for the level of the whole box (round 1 of the scenario scheme)."""
+    return math.isinf(level) and system.in_set(torch.tensor(0.0), level).item()
 
 
-def is_violation(system: System, cost: torch.Tensor) -> torch.Tensor:
-    """Avoid: the rollout failed (min l <= 0). Reach: it never reached the target (min l > 0)."""
-    return cost <= 0 if system.mode == "avoid" else cost > 0
+# ---- rollouts and sampling ------------------------------------------------------------------------
+def violations(system: System, vf, x: torch.Tensor, cfg: VerifyConfig) -> torch.Tensor:
+    """Which states' safe-policy rollouts over [0, T] fail (non-finite rollouts included)."""
+    return system.is_violation(rollout_costs(system, vf, x, cfg.dt, cfg.chunk, cfg.integrator))
 
 
-def in_set(system: System, v: torch.Tensor, delta: float) -> torch.Tensor:
-    """The verified set S_delta: V > delta (avoid) or V < delta (reach)."""
-    return v > delta if system.mode == "avoid" else v < delta
-
-
-def sample_in_set(system: System, vf, delta: float, n: int, cfg: VerifyConfig, g: torch.Generator, device):
-    """n states uniform in S_delta by rejection (None when max_candidates draws do not yield n)."""
-    got, drawn = [], 0
-    count = 0
+def sample_in_set(system: System, vf, level: float, n: int, cfg: VerifyConfig, g: torch.Generator, device):
+    """``(states, drawn)``: n states uniform in {V in_set level} by rejection (None when max_candidates
+    draws do not yield n)."""
+    got, drawn, count = [], 0, 0
     while count < n and drawn < cfg.max_candidates:
         x = system.sample_states(cfg.candidate_batch, g, device=device, verify=True)
         drawn += cfg.candidate_batch
-        v = vf.value(torch.zeros(x.shape[0], device=device), x)
-        keep = x[in_set(system, v, delta)]
+        keep = x[system.in_set(vf.value(torch.zeros(x.shape[0], device=device), x), level)]
         got.append(keep)
         count += keep.shape[0]
     if count < n:
@@ -114,138 +112,167 @@ def sample_in_set(system: System, vf, delta: float, n: int, cfg: VerifyConfig, g
     return torch.cat(got)[:n], drawn
 
 
-def volumes(system: System, vf, delta: float, n: int, g: torch.Generator, device) -> dict:
-    """Learned (V > 0) and recovered (V > delta) volumes: fractions of n uniform states of the box."""
-    x = system.sample_states(n, g, device=device, verify=True)
-    v = vf.value(torch.zeros(n, device=device), x)
-    return {"learned_volume": float(in_set(system, v, 0.0).float().mean()),
-            "recovered_volume": float(in_set(system, v, delta).float().mean()) if math.isfinite(delta) else 0.0,
-            "volume_samples": n}
-
-
 def violator_values(system: System, v: torch.Tensor) -> dict | None:
     """Where the violators' V lie (the inner end first): the next delta is the first, and how far the
     others trail it says whether a few outliers or a broad band of policy failures set it."""
     if v.numel() == 0:
         return None
-    inner = v * system.sign  # larger is deeper inside the learned set, for avoid and reach alike
-    q = torch.quantile(inner.double(), torch.tensor([1.0, 0.99, 0.9, 0.5], dtype=torch.float64, device=v.device))
-    q = (q * system.sign).tolist()
+    deep = system.depth(v.double())
+    q = torch.quantile(deep, torch.tensor([1.0, 0.99, 0.9, 0.5], dtype=torch.float64, device=v.device))
+    q = system.depth(q).tolist()
     return {"worst": q[0], "q99": q[1], "q90": q[2], "median": q[3]}
 
 
+# ---- the conformal curve ---------------------------------------------------------------------------
+def conformal_curve(system: System, v: torch.Tensor, bad: torch.Tensor, levels: int, beta: float) -> list[dict]:
+    """eps(delta) from uniform samples of the box: V at each sample and whether its rollout failed.
+
+    The candidates are the whole box, then ``levels`` levels from 0 to the deepest violator inside the
+    learned set. At each, eps bounds P(violation | x in S_delta) with confidence 1 - beta over all
+    candidates at once: n counts the samples inside S_delta, k the violators among them, and each
+    candidate gets beta / (levels + 1) (a union bound, since the level is chosen from these samples).
+    """
+    deep = system.depth(v.double()).cpu().numpy()
+    bad = bad.cpu().numpy()
+    b = beta / (levels + 1)
+    worst = deep[bad & (deep >= 0)]
+    top = float(worst.max()) if worst.size else 0.0
+    grid = np.linspace(0.0, top, levels) if top > 0 else np.zeros(1)
+    curve = [{"set": "whole_box", "delta": None, "in_set": int(deep.size), "violations": int(bad.sum()),
+              "volume": 1.0, "epsilon": epsilon_bound(int(bad.sum()), int(deep.size), b)}]
+    for lev in grid:
+        inside = deep > lev
+        n_in, k = int(inside.sum()), int((bad & inside).sum())
+        curve.append({"set": "level", "delta": float(system.depth(torch.tensor(float(lev)))), "in_set": n_in,
+                      "violations": k, "volume": n_in / deep.size, "epsilon": epsilon_bound(k, n_in, b)})
+    return curve
+
+
+def choose(curve: list[dict], epsilon: float) -> Verified:
+    """The largest candidate set (the first on the curve) whose eps meets the requested one."""
+    for c in curve:
+        if c["epsilon"] <= epsilon and c["in_set"] > 0:
+            return Verified(c["set"], c["delta"])
+    return Verified("empty")
+
+
+# ---- the two schemes -------------------------------------------------------------------------------
 def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, log=print) -> dict:
-    """The iterative zero-violation scenario scheme, plus a re-check of the final delta."""
+    """The iterative zero-violation scenario scheme, a re-check of the final delta, and the conformal curve of
+    round 1 (whose samples are uniform over the whole box)."""
     n = scenario_count(cfg.epsilon, cfg.beta)
-    s = system.sign
-    delta = -s * math.inf
-    rounds = []
-    empty = False
+    level = -system.sign * math.inf
+    rounds, curve, empty = [], None, False
     for r in range(cfg.rounds):
         t0 = time.perf_counter()
-        x, drawn = sample_in_set(system, vf, delta, n, cfg, g, device)
+        x, drawn = sample_in_set(system, vf, level, n, cfg, g, device)
+        whole = _unbounded(system, level)
+        where = "the whole box" if whole else f"delta {level:.4g}"
         if x is None:
             empty = True
-            rounds.append({"round": r + 1, "delta": delta, "drawn": drawn, "samples": 0, "violations": None})
+            rounds.append({"round": r + 1, "delta": None if whole else level, "drawn": drawn, "samples": 0,
+                           "violations": None})
+            log(f"round {r + 1}: fewer than {n:,} states above {where} in {drawn:,} draws: the verified set is empty")
             break
         v = vf.value(torch.zeros(n, device=device), x)
-        bad = is_violation(system, rollout_costs(system, vf, x, cfg.dt, cfg.chunk, cfg.integrator))
+        bad = violations(system, vf, x, cfg)
         nv = int(bad.sum())
         sec = time.perf_counter() - t0
-        rounds.append({"round": r + 1, "delta": delta, "samples": n, "drawn": drawn, "violations": nv,
-                       "seconds": sec, "rollouts_per_s": n / sec, "violator_values": violator_values(system, v[bad])})
-        w = rounds[-1]["violator_values"]
-        log(f"round {r + 1}: delta {delta:.4g}, {nv} violations among {n:,} rollouts ({n / sec:,.0f} rollouts/s)"
+        if r == 0:
+            curve = conformal_curve(system, v, bad, cfg.conformal_levels, cfg.beta)
+        w = violator_values(system, v[bad])
+        rounds.append({"round": r + 1, "delta": None if whole else level, "samples": n, "drawn": drawn,
+                       "violations": nv, "seconds": sec, "rollouts_per_s": n / sec, "violator_values": w})
+        log(f"round {r + 1}: {where}: {nv} violations among {n:,} rollouts ({n / sec:,.0f} rollouts/s)"
             + (f"; violators' V: worst {w['worst']:.4g}, 99% {w['q99']:.4g}, median {w['median']:.4g}" if w else ""))
         if nv == 0:
             break
-        delta = w["worst"]  # the largest V among the violators (the smallest for reach)
+        level = w["worst"]  # the largest V among the violators (the smallest for reach)
+    converged = not empty and rounds[-1]["violations"] == 0
     if empty:
-        delta = s * math.inf
-    last = rounds[-1]
-    converged = last["violations"] == 0
+        verified = Verified("empty")
+    elif _unbounded(system, level):
+        verified = Verified("whole_box")
+    else:
+        verified = Verified("level", level)
     recheck = None
-    if cfg.recheck and not empty and math.isfinite(delta):
+    if cfg.recheck and not empty:
         t0 = time.perf_counter()
-        x, drawn = sample_in_set(system, vf, delta, n, cfg, g, device)
+        x, drawn = sample_in_set(system, vf, level, n, cfg, g, device)
         if x is None:
             recheck = {"samples": 0, "drawn": drawn, "violations": None}
         else:
-            nv = int(is_violation(system, rollout_costs(system, vf, x, cfg.dt, cfg.chunk, cfg.integrator)).sum())
+            nv = int(violations(system, vf, x, cfg).sum())
             recheck = {"samples": n, "drawn": drawn, "violations": nv, "seconds": time.perf_counter() - t0,
                        "epsilon_bound": epsilon_bound(nv, n, cfg.beta)}
-            log(f"re-check: delta {delta:.4g}, {nv} violations among {n:,} fresh rollouts")
+            log(f"re-check: {nv} violations among {n:,} fresh rollouts of the verified set")
     # The guarantee: with confidence 1 - beta, P(violation | S_delta) <= eps. The fresh re-check
     # samples bound it directly (Clopper-Pearson); without a re-check, the zero-violation round does.
     if empty:
-        holds = True
+        holds = False
     elif recheck is not None and recheck.get("violations") is not None:
         holds = recheck["epsilon_bound"] <= cfg.epsilon
     else:
         holds = converged
-    return {"delta": delta, "rounds": rounds, "scenario_samples": n, "recheck": recheck, "empty": empty,
-            "converged": converged, "guarantee_holds": bool(holds)}
+    return {"verified": verified, "rounds": rounds, "scenario_samples": n, "recheck": recheck,
+            "converged": converged, "guarantee_holds": bool(holds), "curve": curve,
+            "curve_source": "round 1: uniform over the box"}
 
 
 def conformal(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, log=print) -> dict:
-    """eps(delta) from one batch of uniform rollouts; the smallest delta whose eps <= cfg.epsilon."""
+    """eps(delta) from one batch of uniform rollouts; the largest candidate set whose eps <= cfg.epsilon."""
     n = cfg.conformal_samples
     t0 = time.perf_counter()
     x = system.sample_states(n, g, device=device, verify=True)
     v = vf.value(torch.zeros(n, device=device), x)
-    bad = is_violation(system, rollout_costs(system, vf, x, cfg.dt, cfg.chunk, cfg.integrator))
+    bad = violations(system, vf, x, cfg)
     sec = time.perf_counter() - t0
-    s = system.sign
-    vs = s * v  # larger = safer in both modes
-    bad_safe = vs[bad & (vs >= 0)]
-    top = float(bad_safe.max()) if bad_safe.numel() else 0.0
-    levels = np.linspace(0.0, top, cfg.conformal_levels) if top > 0 else np.array([0.0])
-    curve = []
-    vs_np, bad_np = vs.cpu().numpy(), bad.cpu().numpy()
-    for lev in levels:
-        inside = vs_np > lev
-        k = int((bad_np & inside).sum())
-        curve.append({"delta": float(s * lev), "violations": k, "in_set": int(inside.sum()),
-                      "epsilon": epsilon_bound(k, n, cfg.beta), "volume": float(inside.mean())})
-    ok = [c for c in curve if c["epsilon"] <= cfg.epsilon]
-    chosen = ok[0] if ok else None
-    if chosen is None:
-        log(f"conformal: no level of the curve reaches eps <= {cfg.epsilon}; the verified set is empty")
-    delta = chosen["delta"] if chosen else s * math.inf
-    return {"delta": delta, "curve": curve, "conformal_samples": n, "violations": int(bad_np.sum()),
-            "rollouts_per_s": n / sec, "seconds": sec, "guarantee_holds": chosen is not None,
-            "epsilon_at_delta": chosen["epsilon"] if chosen else None}
+    curve = conformal_curve(system, v, bad, cfg.conformal_levels, cfg.beta)
+    verified = choose(curve, cfg.epsilon)
+    if verified.kind == "empty":
+        log(f"conformal: no level of the curve reaches eps <= {cfg.epsilon:g}; the verified set is empty")
+    chosen = next((c for c in curve if (c["set"], c["delta"]) == (verified.kind, verified.delta)), None)
+    return {"verified": verified, "curve": curve, "curve_source": "conformal_samples uniform over the box",
+            "conformal_samples": n, "violations": int(bad.sum()), "rollouts_per_s": n / sec, "seconds": sec,
+            "guarantee_holds": chosen is not None, "epsilon_at_delta": chosen["epsilon"] if chosen else None}
 
 
-# ---- against a ground truth ----------------------------------------------------------------------
-def slice_states(system: System, x: torch.Tensor, fixed: dict) -> torch.Tensor:
-    """States moved onto a named slice (fixed values and ties, see :mod:`reachcli.slices`)."""
-    return slices.apply(system, x, fixed)
+# ---- volumes, and metrics against a ground truth ---------------------------------------------------
+def volumes(system: System, vf, verified: Verified, n: int, g: torch.Generator, device,
+            fixed: dict | None = None) -> dict:
+    """Learned (V in_set 0) and recovered (in the verified set) volumes: fractions of n uniform states of the
+    box of interest (on a slice with ``fixed``)."""
+    x = system.sample_states(n, g, device=device, verify=True)
+    if fixed:
+        x = slices.apply(system, x, fixed)
+    v = vf.value(torch.zeros(n, device=device), x)
+    return {"learned_volume": float(system.in_set(v, 0.0).float().mean()),
+            "recovered_volume": float(verified.contains(system, v).float().mean()), "volume_samples": n}
 
 
-def compare(system: System, vf, truth, delta: float, n: int, g: torch.Generator, device,
+def compare(system: System, vf, truth, verified: Verified, n: int, g: torch.Generator, device,
             fixed: dict | None = None) -> dict:
     """MSE of V(x, 0) against a ground truth, FP and FN rates of the verified set, the true volume."""
     x = system.sample_states(n, g, device=device, verify=True)
     if fixed:
-        x = slice_states(system, x, fixed)
+        x = slices.apply(system, x, fixed)
     z = torch.zeros(n, device=device)
     v = vf.value(z, x).double()
     gt = truth.value(z.cpu(), x.cpu()).double().to(v.device)
-    verified = in_set(system, v, delta) if math.isfinite(delta) else torch.zeros_like(v, dtype=torch.bool)
-    learned = in_set(system, v, 0.0)
-    true_safe = in_set(system, gt, 0.0)
-    n_ver, n_true = int(verified.sum()), int(true_safe.sum())
+    ver = verified.contains(system, v)
+    true_good = system.in_set(gt, 0.0)
+    n_ver, n_true = int(ver.sum()), int(true_good.sum())
+    good = system.good_set
     return {
         "samples": n,
         "mse": float(((v - gt) ** 2).mean()),
         "true_volume": n_true / n,
         "recovered_volume": n_ver / n,
-        "learned_volume": float(learned.float().mean()),
-        "fp_rate": (int((verified & ~true_safe).sum()) / n_ver) if n_ver else 0.0,
+        "learned_volume": float(system.in_set(v, 0.0).float().mean()),
+        "fp_rate": (int((ver & ~true_good).sum()) / n_ver) if n_ver else 0.0,
         "fp_rate_denominator": "states in the verified set",
-        "fp_of_all": int((verified & ~true_safe).sum()) / n,
-        "fn_rate": (int((~verified & true_safe).sum()) / n_true) if n_true else 0.0,
-        "fn_rate_denominator": "truly safe states" if system.mode == "avoid" else "truly reachable states",
-        "recovered_of_true": (int((verified & true_safe).sum()) / n_true) if n_true else 0.0,
+        "fp_of_all": int((ver & ~true_good).sum()) / n,
+        "fn_rate": (int((~ver & true_good).sum()) / n_true) if n_true else 0.0,
+        "fn_rate_denominator": f"truly {good} states",
+        "recovered_of_true": (int((ver & true_good).sum()) / n_true) if n_true else 0.0,
     }

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 
 from systems.base import ControlAffineSystem, System
 from systems.drone2d import Drone2D
@@ -18,13 +20,20 @@ __all__ = [
 
 
 def system_class(spec: str) -> type[System]:
-    """The class named by a registry name or by ``package.module:ClassName``."""
+    """The class named by a registry name or by ``package.module:ClassName``.
+
+    A module is looked for in the current folder first (as ``python -m`` does), so a user's own
+    ``examples/my_system.py`` works from the project root with the installed ``reach`` command.
+    """
     if spec in REGISTRY:
         return REGISTRY[spec]
     if ":" not in spec:
         known = ", ".join(sorted(REGISTRY))
         raise ValueError(f"unknown system {spec!r} (known: {known}; or give package.module:ClassName)")
     module_name, _, attr = spec.partition(":")
+    cwd = os.getcwd()
+    if cwd not in sys.path:
+        sys.path.insert(0, cwd)
     try:
         module = importlib.import_module(module_name)
     except ImportError as e:

@@ -3,17 +3,26 @@
 Every method works on tensors of shape ``[..., n]`` (states), ``[..., m]`` (controls) and
 ``[..., n]`` (costates), on any device and dtype. Time is the paper's clock: t in [0, T] with
 V(x, T) = l(x). For ``avoid`` problems the controller maximises the value (l > 0 is safe); for
-``reach`` problems it minimises it (l <= 0 is the target).
+``reach`` problems it minimises it (l <= 0 is the target). The avoid/reach flips of set membership,
+violations and false positives live here and nowhere else.
 """
 
 from __future__ import annotations
 
+import inspect
 import math
 from typing import ClassVar
 
 import torch
 
 MODES = ("avoid", "reach")
+
+
+def _plain(value):
+    """A constructor argument as plain data (tuples as lists), for provenance and JSON."""
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    return value
 
 
 class System:
@@ -24,20 +33,29 @@ class System:
     control_names: tuple[str, ...] = ()
     mode: str = "avoid"
     horizon: float = 1.0
-    angle_dims: tuple[int, ...] = ()
+    angle_dims: tuple[int, ...] = ()  # periodic states, wrapped into [-pi, pi)
     description: str = ""
     state_dependent_controls: bool = False  # True when control_box depends on x (then clamp every step)
+    units: ClassVar[dict[str, str]] = {}  # state name -> unit, for plot axes
 
     def __init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"system {self.name}: mode must be one of {MODES}, got {self.mode!r}")
+        if not float(self.horizon) > 0:
+            raise ValueError(f"system {self.name}: the horizon must be > 0, got {self.horizon}")
         n, m = len(self.state_names), len(self.control_names)
         sb, cb = self.state_bounds, self.control_bounds
         if tuple(sb.shape) != (n, 2) or tuple(cb.shape) != (m, 2):
             raise ValueError(f"system {self.name}: state_bounds must be [{n}, 2], control_bounds [{m}, 2]")
+        if bool((sb[:, 1] <= sb[:, 0]).any()) or bool((cb[:, 1] < cb[:, 0]).any()):
+            raise ValueError(f"system {self.name}: every box needs low < high")
         vb = self.verify_bounds
         if tuple(vb.shape) != (n, 2) or bool((vb[:, 0] < sb[:, 0]).any() or (vb[:, 1] > sb[:, 1]).any()):
             raise ValueError(f"system {self.name}: verify_bounds must be [{n}, 2] and inside state_bounds")
+        for i in self.angle_dims:
+            if abs(float(sb[i, 0]) + math.pi) > 1e-3 or abs(float(sb[i, 1]) - math.pi) > 1e-3:
+                raise ValueError(f"system {self.name}: the angle {self.state_names[i]!r} needs the range [-pi, pi]")
+        self.params()  # every constructor parameter must be readable back (provenance, reloading)
 
     # ---- data -----------------------------------------------------------------------------
     @property
@@ -73,8 +91,43 @@ class System:
         return 1.0 if self.mode == "avoid" else -1.0
 
     def params(self) -> dict:
-        """Constructor parameters, recorded in every artifact's provenance."""
-        return {}
+        """Constructor parameters, read back from the attributes of the same names (provenance, reloading)."""
+        out = {}
+        for key, p in inspect.signature(type(self).__init__).parameters.items():
+            if key == "self" or p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
+                continue
+            if not hasattr(self, key):
+                raise ValueError(f"system {self.name}: constructor parameter {key!r} is not kept as self.{key}")
+            out[key] = _plain(getattr(self, key))
+        return out
+
+    # ---- avoid / reach: which side of a level is the good one -----------------------------
+    @property
+    def good_set(self) -> str:
+        """What {V > 0} (avoid) or {V < 0} (reach) is called: ``safe`` or ``reachable``."""
+        return "safe" if self.mode == "avoid" else "reachable"
+
+    def depth(self, v: torch.Tensor) -> torch.Tensor:
+        """V oriented so that larger is deeper inside the good set, for avoid and reach alike."""
+        return v if self.mode == "avoid" else -v
+
+    def in_set(self, v: torch.Tensor, level: float = 0.0) -> torch.Tensor:
+        """The super-level set V > level (avoid) or the sub-level set V < level (reach); NaN is outside."""
+        return v > level if self.mode == "avoid" else v < level
+
+    def is_violation(self, cost: torch.Tensor) -> torch.Tensor:
+        """A rollout's cost min_k l(x_k) failed: avoid, it touched l <= 0; reach, it never reached l <= 0.
+
+        A non-finite cost (a NaN or diverging rollout) is a violation in both modes.
+        """
+        bad = ~(cost > 0) if self.mode == "avoid" else ~(cost <= 0)
+        return bad | ~torch.isfinite(cost)
+
+    def false_positive(self, v: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+        """The network calls a point good (V >= 0 avoid, V <= 0 reach) that its label calls bad."""
+        if self.mode == "avoid":
+            return (label < 0) & (v >= 0)
+        return (label > 0) & (v <= 0)
 
     # ---- batched functions ----------------------------------------------------------------
     def dynamics(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -126,6 +179,19 @@ class System:
         r = torch.rand((n, self.state_dim), generator=generator, device=device, dtype=dtype)
         return self.wrap_state(sb[:, 0] + r * (sb[:, 1] - sb[:, 0]))
 
+    # ---- optional hooks (defaults: none) ----------------------------------------------------
+    def decomposition(self) -> dict | None:
+        """``{subsystem, pairs, combine}`` when V splits into 2-D pair problems (exact ground truth), else None."""
+        return None
+
+    def obstacles_2d(self, xdim: str, ydim: str) -> list[tuple[float, float, float]]:
+        """Circles (centre x, centre y, radius) to draw on a plot over these two states."""
+        return []
+
+    def unit(self, state: str) -> str:
+        """The unit of a state for plot axes ('' when unitless or unknown)."""
+        return self.units.get(state, "")
+
     # ---- MPC defaults ---------------------------------------------------------------------
     def mpc_nominal_control(self, x: torch.Tensor) -> torch.Tensor:
         """The nominal control that starts the MPC search, ``[..., m]`` (zero by default)."""
@@ -157,6 +223,8 @@ class ControlAffineSystem(System):
 
     As in ``hj_reachability``: the optimum of <p, G u> over a box is attained at an extreme point,
     per control dimension, on the side given by the sign of (G^T p)_j and the problem's direction.
+    A system gives ``f0`` and ``G``; where G is sparse it may also give ``G u`` and ``G^T p`` in
+    closed form (:meth:`control_effect`, :meth:`control_gains`), and everything else follows.
     """
 
     def open_loop_dynamics(self, x: torch.Tensor) -> torch.Tensor:
@@ -167,16 +235,27 @@ class ControlAffineSystem(System):
         """G(x), ``[..., n, m]``."""
         raise NotImplementedError
 
+    def control_effect(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """G(x) u, ``[..., n]``."""
+        return (self.control_jacobian(x) * u.unsqueeze(-2)).sum(-1)
+
+    def control_gains(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """G(x)^T p, ``[..., m]``: the rate at which each control moves <p, f>."""
+        return (self.control_jacobian(x) * p.unsqueeze(-1)).sum(-2)
+
     def dynamics(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        return self.open_loop_dynamics(x) + (self.control_jacobian(x) @ u.unsqueeze(-1)).squeeze(-1)
+        return self.open_loop_dynamics(x) + self.control_effect(x, u)
 
     def optimal_control(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-        gp = (self.control_jacobian(x).transpose(-1, -2) @ p.unsqueeze(-1)).squeeze(-1)  # [..., m]
         lo, hi = self.control_box(x)
-        return torch.where(self.sign * gp >= 0, hi, lo)
+        return torch.where(self.sign * self.control_gains(x, p) >= 0, hi, lo)
 
     def hamiltonian(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-        return (p * self.dynamics(x, self.optimal_control(x, p))).sum(-1)
+        """<p, f0(x)> + <G^T p, u*>: the optimum over the box's extreme point."""
+        gains = self.control_gains(x, p)
+        lo, hi = self.control_box(x)
+        u = torch.where(self.sign * gains >= 0, hi, lo)
+        return (p * self.open_loop_dynamics(x)).sum(-1) + (gains * u).sum(-1)
 
     def max_abs_dynamics(self, x: torch.Tensor) -> torch.Tensor:
         lo, hi = self.control_box(x)

@@ -17,30 +17,19 @@ class Drone2D(ControlAffineSystem):
     control_names = ("u",)
     mode = "avoid"
     description = "parameterized vertical drone avoiding the ground (z=0) and the ceiling (z=3)"
+    units = {"z": "m", "vz": "m/s"}
 
-    def __init__(
-        self,
-        k_max: float = 12.0,
-        gravity: float = 9.8,
-        u_max: float = 1.0,
-        horizon: float = 1.2,
-        z_range: tuple[float, float] = (-0.5, 3.5),
-        vz_range: tuple[float, float] = (-4.0, 4.0),
-        nominal: str = "reference",
-    ) -> None:
+    def __init__(self, k_max: float = 12.0, gravity: float = 9.8, u_max: float = 1.0, horizon: float = 1.2,
+                 z_range: tuple[float, float] = (-0.5, 3.5), vz_range: tuple[float, float] = (-4.0, 4.0),
+                 nominal: str = "reference") -> None:
         if nominal not in ("reference", "hover"):
             raise ValueError(f"drone2d: nominal must be 'reference' or 'hover', got {nominal!r}")
-        self.k_max, self.gravity, self.u_max = float(k_max), float(gravity), float(u_max)
-        self.horizon = float(horizon)
+        if not (k_max > 0 and gravity >= 0 and u_max > 0):
+            raise ValueError(f"drone2d: k_max and u_max must be > 0 and gravity >= 0 (got {k_max}, {u_max}, {gravity})")
+        self.k_max, self.gravity, self.u_max, self.horizon = float(k_max), float(gravity), float(u_max), float(horizon)
         self.z_range, self.vz_range = tuple(map(float, z_range)), tuple(map(float, vz_range))
         self.nominal = nominal
         super().__init__()
-
-    def params(self) -> dict:
-        return {
-            "k_max": self.k_max, "gravity": self.gravity, "u_max": self.u_max, "horizon": self.horizon,
-            "z_range": list(self.z_range), "vz_range": list(self.vz_range), "nominal": self.nominal,
-        }
 
     @property
     def state_bounds(self) -> torch.Tensor:
@@ -60,30 +49,18 @@ class Drone2D(ControlAffineSystem):
         return torch.stack([zero, x[..., 2], zero], -1).unsqueeze(-1)
 
     def dynamics(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Closed form: the MPC's hot loop (100K states: 0.33 ms against 3.4 ms as f0 + G u, one thread)."""
         vz, k = x[..., 1], x[..., 2]
         return torch.stack([vz, k * u[..., 0] - self.gravity, torch.zeros_like(vz)], -1)
 
     def boundary(self, x: torch.Tensor) -> torch.Tensor:
         return 1.5 - (x[..., 0] - 1.5).abs()
 
-    def hamiltonian(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-        vz, k = x[..., 1], x[..., 2]
-        return p[..., 0] * vz - self.gravity * p[..., 1] + self.sign * self.u_max * (k * p[..., 1]).abs()
-
-    def optimal_control(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-        s = self.sign * x[..., 2] * p[..., 1]
-        return torch.where(s >= 0, self.u_max, -self.u_max).unsqueeze(-1).to(x.dtype)
-
-    def max_abs_dynamics(self, x: torch.Tensor) -> torch.Tensor:
-        vz, k = x[..., 1], x[..., 2]
-        return torch.stack([vz.abs(), self.gravity + self.u_max * k.abs(), torch.zeros_like(vz)], -1)
-
     def mpc_nominal_control(self, x: torch.Tensor) -> torch.Tensor:
         """The reference's hover thrust at K = k_max for every state, or hover at the state's own K."""
         if self.nominal == "reference":
             return torch.full((*x.shape[:-1], 1), self.gravity / self.k_max, dtype=x.dtype, device=x.device)
-        u = self.gravity / x[..., 2:3].clamp_min(1e-6)
-        return u.clamp(-self.u_max, self.u_max)
+        return (self.gravity / x[..., 2:3].clamp_min(1e-6)).clamp(-self.u_max, self.u_max)
 
     def mpc_noise_std(self) -> list[float]:
         return [math.sqrt(2.0)]

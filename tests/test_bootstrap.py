@@ -5,9 +5,9 @@ import math
 import numpy as np
 import torch
 
-from reachcli import mpc
-from reachcli.bootstrap import bootstrap_labels
 from reachcli.config import MPCConfig
+from reachcli.labels import mpc
+from reachcli.labels.bootstrap import bootstrap_labels
 from systems import Drone2D
 
 NAN = math.nan

@@ -14,7 +14,7 @@ from reachcli import plots, stages
 from reachcli.artifacts import read_labels
 from reachcli.config import load_config
 from reachcli.errors import ReachError
-from reachcli.valuefn import load_value_function
+from reachcli.load import load_value_function
 
 
 def _pipeline(case: str, tmp_path, ground_truth: bool):

@@ -72,7 +72,7 @@ def test_smoke_pipeline(tmp_path):
 
 def test_report_says_when_the_rounds_did_not_converge():
     """A scenario run whose last round still found violations says so (the JSON's converged: false)."""
-    from reachcli.cli import format_report
+    from reachcli.report import format_report
 
     rd = [{"round": 1, "delta": math.inf, "samples": 10, "drawn": 10, "violations": 3},
           {"round": 2, "delta": -0.1, "samples": 10, "drawn": 30, "violations": 1}]

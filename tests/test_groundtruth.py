@@ -6,7 +6,7 @@ import torch
 from toy_systems import DoubleIntegrator
 
 from reachcli import groundtruth as gt
-from reachcli.config import GroundTruthConfig
+from reachcli.config import GroundTruthConfig, load_config
 from reachcli.errors import ReachError
 from reachcli.valuefn import GridValueFunction
 from systems import Drone2D
@@ -111,5 +111,5 @@ def test_grid_errors_are_named():
         gt.make_grid(s, GroundTruthConfig(grid=[10, 10]), "cpu", torch.float32)
     with pytest.raises(ReachError, match="ground_truth.domain"):
         gt.make_grid(s, GroundTruthConfig(grid=[5, 5, 5], domain=[[0, 1], [1, 0], [0, 1]]), "cpu", torch.float32)
-    with pytest.raises(ReachError, match="ground_truth.scheme"):
-        solve(s, [5, 5, 2], None, scheme="weno9")
+    with pytest.raises(ReachError, match="config key 'ground_truth.scheme' must be one of 'weno5', 'eno2', 'upwind1'"):
+        load_config(None, None, ["ground_truth.scheme=weno9"], system="drone2d")

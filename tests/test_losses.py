@@ -58,10 +58,10 @@ def test_finetune_loss_weights_exactly_the_false_positives():
     s = DoubleIntegrator("avoid")
     v = torch.tensor([0.5, 0.2, -0.3, 0.4, -0.1])
     y = torch.tensor([-0.1, 0.3, -0.2, 0.0, 0.2])  # FP only at index 0 (label < 0, network >= 0)
-    fp = losses.false_positives(s, v, y)
+    fp = s.false_positive(v, y)
     assert fp.tolist() == [True, False, False, False, False]
     err = (v - y).abs()
     want = (err.sum() + 100 * err[0] * v[0].abs()) / 5
     torch.testing.assert_close(losses.finetune_loss(s, v, y, lambda_fp=100), want)
     reach = DoubleIntegrator("reach")  # reach: the label says unreachable (> 0), the network reachable (<= 0)
-    assert losses.false_positives(reach, v, y).tolist() == [False, False, False, False, True]
+    assert reach.false_positive(v, y).tolist() == [False, False, False, False, True]

@@ -7,9 +7,10 @@ import pytest
 import torch
 from toy_systems import DoubleIntegrator
 
-from reachcli import mpc
-from reachcli.config import MPCConfig
+from reachcli.config import MPCConfig, load_config
 from reachcli.errors import ReachError
+from reachcli.labels import mpc
+from reachcli.rollout import step
 from systems import Drone2D
 
 
@@ -125,8 +126,8 @@ def test_bad_settings_are_named():
     s = Drone2D()
     with pytest.raises(ReachError, match="mpc.noise_std"):
         mpc.noise_std(s, small(noise_std=[1.0, 2.0, 3.0]))
-    with pytest.raises(ReachError, match="mpc.perturbation"):
-        mpc.validate(small(perturbation="cauchy"))
+    with pytest.raises(ReachError, match="config key 'mpc.perturbation' must be one of 'gaussian', 'uniform'"):
+        load_config(None, None, ["mpc.perturbation=cauchy"], system="drone2d")
     assert mpc.noise_std(s, small()) == [pytest.approx(math.sqrt(2))]
 
 
@@ -138,9 +139,9 @@ def test_rk4_removes_eulers_bias_in_free_fall():
     for method, tol in (("rk4", 1e-5), ("euler", 0.2)):
         xe = x
         for _ in range(60):
-            xe = mpc.step(s, xe, u, 0.02, method)
+            xe = step(s, xe, u, 0.02, method)
         assert abs(float(xe[0, 0]) - z_true) < tol
     euler = x
     for _ in range(60):
-        euler = mpc.step(s, euler, u, 0.02, "euler")
+        euler = step(s, euler, u, 0.02, "euler")
     assert float(euler[0, 0]) - z_true == pytest.approx(9.8 * 1.2 * 0.01, rel=1e-3)  # g T dt / 2 too high

@@ -14,8 +14,12 @@ import torch
 from conftest import PIPELINE, ROOT
 
 from reachcli import stages, train
+from reachcli.artifacts import write_labels
+from reachcli.checkpoint import TrainState, load_checkpoint
 from reachcli.config import load_config
 from reachcli.errors import ReachError
+from reachcli.labels import policy
+from reachcli.model import build_model
 
 
 def smoke(*sets):
@@ -113,7 +117,7 @@ def test_segments_and_refine_jobs_equal_one_run(tmp_path, labels):
     last = stages.curriculum(cfg, inp, prev, tmp_path / "last.pt")
     assert_same_weights(one, last)
     # a segment that needs a refine job's labels says so
-    with pytest.raises(ReachError, match="a refinement is due here"):
+    with pytest.raises(ReachError, match="input missing: a refinement is due after"):
         stages.curriculum(cfg, None, tmp_path / "seg0.pt", tmp_path / "x.pt")
 
 
@@ -136,7 +140,7 @@ def test_nan_stops_the_stage_and_keeps_the_last_good_checkpoint(tmp_path, labels
 
 
 def test_finetune_and_checkpoint_as_value_function(tmp_path, labels):
-    from reachcli.valuefn import load_value_function
+    from reachcli.load import load_value_function
 
     cfg = smoke()
     pre = stages.pretrain(cfg, labels, tmp_path / "pre.pt")
@@ -156,13 +160,14 @@ def test_finetune_and_checkpoint_as_value_function(tmp_path, labels):
 
 def test_finetune_rollouts_can_start_near_the_boundary(tmp_path, labels):
     from reachcli.artifacts import read_labels
-    from reachcli.valuefn import load_value_function
+    from reachcli.load import load_value_function
 
     pre = stages.pretrain(smoke("pretrain.steps=5"), labels, tmp_path / "pre.pt")
     vf = load_value_function(pre)
 
     def start_values(*sets):  # |V(0, x)| at the rollout starts of the finetune's label set
-        path = stages.policy_labels(smoke(*sets), vf.system, vf, 0, tmp_path / f"l{len(sets)}.h5", [])
+        labels = policy.policy_labels(smoke(*sets), vf.system, vf, 0, "cpu", [])
+        path = write_labels(tmp_path / f"l{len(sets)}.h5", labels)
         lab = read_labels(path, vf.system)
         x = torch.as_tensor(lab.x[abs(lab.t) < 0.005])  # starts whose own label was kept (t0 = 0)
         return vf.value(torch.zeros(len(x)), x).detach().abs()
@@ -171,12 +176,12 @@ def test_finetune_rollouts_can_start_near_the_boundary(tmp_path, labels):
     edge = start_values("finetune.boundary_fraction=1.0", "finetune.boundary_band=0.3")
     assert len(edge) > 10 and len(uniform) > 10
     assert float(uniform.max()) > 1.0 and float(edge.max()) < 0.3
-    x = stages.near_boundary_states(vf.system, vf, 300, 0.4, 0.2, torch.Generator().manual_seed(1), "cpu")
+    x = policy.near_boundary_states(vf.system, vf, 300, 0.4, 0.2, torch.Generator().manual_seed(1), "cpu")
     assert x.shape == (300, 3) and float(vf.value(torch.full((300,), 0.4), x).abs().max()) < 0.2
     with pytest.raises(ReachError, match=r"finetune.boundary_band' \(1e-12\): only 0 of 2000000"):
-        stages.near_boundary_states(vf.system, vf, 5, 0.0, 1e-12, torch.Generator().manual_seed(0), "cpu",
+        policy.near_boundary_states(vf.system, vf, 5, 0.0, 1e-12, torch.Generator().manual_seed(0), "cpu",
                                     chunk=500_000)
-    with pytest.raises(ReachError, match=r"'finetune.boundary_fraction' must be in \[0, 1\], got 1.5"):
+    with pytest.raises(ReachError, match=r"'finetune.boundary_fraction' must be >= 0 and <= 1, got 1.5"):
         stages.finetune(smoke("finetune.boundary_fraction=1.5"), pre, tmp_path / "f.pt")
 
 
@@ -184,7 +189,7 @@ def test_finetune_relabels_from_the_current_policy(tmp_path, labels):
     """Every relabel_every steps new policy labels replace the old: one label set per block, each drawn
     from the network of that step (so the rollouts differ), the checkpoint naming the last one."""
     from reachcli.artifacts import read_labels
-    from reachcli.valuefn import load_value_function
+    from reachcli.load import load_value_function
 
     cfg = smoke("finetune.relabel_every=8")  # 20 steps: label sets at steps 0, 8 and 16
     pre = stages.pretrain(cfg, labels, tmp_path / "pre.pt")
@@ -195,7 +200,7 @@ def test_finetune_relabels_from_the_current_policy(tmp_path, labels):
     lab = [read_labels(p, system) for p in sets]
     assert [int(x.attrs["relabel"]) for x in lab] == [0, 1, 2]
     vf0 = load_value_function(pre)  # the same draws from the starting network: set 0 alone is theirs
-    same = [read_labels(stages.policy_labels(cfg, system, vf0, i, tmp_path / f"p{i}.h5", []), system) for i in (0, 2)]
+    same = [policy.policy_labels(cfg, system, vf0, i, "cpu", []) for i in (0, 2)]
     assert len(same[0].v) == len(lab[0].v) and np.allclose(same[0].v, lab[0].v, atol=1e-6)
     assert not (len(same[1].v) == len(lab[2].v) and np.allclose(same[1].v, lab[2].v, atol=1e-6))
     assert torch.load(fin, weights_only=True)["labels_path"] == str(sets[-1])
@@ -208,8 +213,7 @@ def test_finetune_keeps_a_pool_of_its_false_positives(tmp_path, labels):
     """finetune.failure_fraction: at each relabel the labels unsafe where the network says safe join a
     pool kept over relabels, and that share of every data batch is drawn from it."""
     from reachcli.artifacts import read_labels
-    from reachcli.losses import false_positives
-    from reachcli.valuefn import load_value_function
+    from reachcli.load import load_value_function
 
     pre = stages.pretrain(smoke("pretrain.steps=5"), labels, tmp_path / "pre.pt")
     cfg = smoke("finetune.relabel_every=8", "finetune.failure_fraction=0.25", "finetune.num_states=200")
@@ -218,7 +222,7 @@ def test_finetune_keeps_a_pool_of_its_false_positives(tmp_path, labels):
     pools = [read_labels(tmp_path / f"fin.failures-{i}.h5", system) for i in range(3)]
     sets = [read_labels(tmp_path / f"fin.labels-{i}.h5", system) for i in range(3)]
     vf0 = load_value_function(pre)  # pool 0: exactly the false positives of set 0 under the starting network
-    fp0 = false_positives(system, vf0.value(torch.as_tensor(sets[0].t), torch.as_tensor(sets[0].x)),
+    fp0 = system.false_positive(vf0.value(torch.as_tensor(sets[0].t), torch.as_tensor(sets[0].x)),
                           torch.as_tensor(sets[0].v)).numpy()
     assert fp0.sum() > 0 and len(pools[0]) == fp0.sum() and np.array_equal(pools[0].v, sets[0].v[fp0])
     assert (pools[0].v < 0).all() and int(pools[0].attrs["found"]) == fp0.sum()
@@ -231,7 +235,7 @@ def test_finetune_keeps_a_pool_of_its_false_positives(tmp_path, labels):
     mix = train.MixedLabels(base, train.Labels(marked, "cpu"), 0.25)
     t, _, _ = mix.sample(400, 0.0, torch.Generator().manual_seed(0))
     assert int((t == 5.0).sum()) == 100 and not (t[:300] != 5.0).all()
-    with pytest.raises(ReachError, match=r"'finetune.failure_fraction' must be in \[0, 1\), got 1.0"):
+    with pytest.raises(ReachError, match=r"'finetune.failure_fraction' must be >= 0 and < 1, got 1.0"):
         stages.finetune(smoke("finetune.failure_fraction=1.0"), pre, tmp_path / "f.pt")
     assert not list(tmp_path.glob("f.*"))
 
@@ -245,11 +249,11 @@ def test_finetune_pde_points_sets_its_collocation_count(monkeypatch, tmp_path, l
     monkeypatch.setattr(train, "sample_pde", lambda s, n, *a: (seen.append(n), sample(s, n, *a))[1])
     g = torch.Generator().manual_seed(0)
     for c, phase in ((cfg, "finetune"), (cfg, "curriculum"), (smoke(), "finetune")):
-        model = train.build_model(system, c.model, "cpu")
-        train.train_step(model, train.make_optimizer(model, 1e-5), c, train.TrainState(phase=phase), None, 0.0, g)
+        model = build_model(system, c.model, "cpu")
+        train.train_step(model, train.make_optimizer(model, 1e-5), c, TrainState(phase=phase), None, 0.0, g)
     assert seen == [100, cfg.train.pde_points, cfg.train.pde_points] and cfg.train.pde_points != 100
     pre = stages.pretrain(smoke("pretrain.steps=2"), labels, tmp_path / "pre.pt")
-    with pytest.raises(ReachError, match=r"'finetune.pde_points' must be >= 0 \(0: train.pde_points\), got -1"):
+    with pytest.raises(ReachError, match=r"'finetune.pde_points' must be >= 0, got -1"):
         stages.finetune(smoke("finetune.pde_points=-1"), pre, tmp_path / "f.pt")
     assert not list(tmp_path.glob("f.*"))
 
@@ -260,16 +264,16 @@ def test_bad_checkpoints_are_named(tmp_path, labels):
     trunc = tmp_path / "trunc.pt"
     trunc.write_bytes(good.read_bytes()[:500])
     with pytest.raises(ReachError, match="trunc.pt: not a readable checkpoint"):
-        train.load_checkpoint(trunc)
+        load_checkpoint(trunc)
     with pytest.raises(ReachError, match="no such checkpoint"):
-        train.load_checkpoint(tmp_path / "none.pt")
+        load_checkpoint(tmp_path / "none.pt")
     torch.save({"kind": "something"}, tmp_path / "other.pt")
     with pytest.raises(ReachError, match="not a reach checkpoint"):
-        train.load_checkpoint(tmp_path / "other.pt")
+        load_checkpoint(tmp_path / "other.pt")
     # a network of another omega loads without a shape error: the stages going on from it refuse it
     with pytest.raises(ReachError, match=r"p.pt: its network has model.omega = 30.0, the config's is 10.0"):
         stages.curriculum(smoke("model.omega=10"), labels, good, tmp_path / "c.pt")
-    with pytest.raises(ReachError, match=r"model.omega = 30.0.*--set model.omega=30.0"):
+    with pytest.raises(ReachError, match=r"model.omega = 30.0.*set model.omega to 30.0"):
         stages.finetune(smoke("model.omega=10"), good, tmp_path / "f.pt")
     assert not (tmp_path / "c.pt").exists() and not (tmp_path / "f.pt").exists()
     # a partial checkpoint from another config is not silently resumed
@@ -286,4 +290,4 @@ def test_resume_ignores_settings_that_do_not_change_training(tmp_path, labels):
     out = stages.pretrain(smoke("pretrain.steps=5", "verify.epsilon=0.01", "ground_truth.save_every=0.2"), labels,
                           tmp_path / "q.pt")
     assert out.exists() and not (tmp_path / "q.pt.partial").exists()
-    assert train.load_checkpoint(out)["step"] == 5
+    assert load_checkpoint(out)["step"] == 5

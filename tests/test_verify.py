@@ -1,4 +1,5 @@
-"""Verification: the scenario count, planted violations, the conformal curve, metrics and plots."""
+"""Verification: the scenario count, planted violations, the conformal curve, metrics and plots; and each
+defect of a verification that claimed too much (conditional eps, whole box, NaN rollouts, dt, empty set)."""
 
 import json
 import math
@@ -10,7 +11,8 @@ import torch
 from reachcli import groundtruth as gt
 from reachcli import verify as ver
 from reachcli.config import GroundTruthConfig, VerifyConfig
-from reachcli.valuefn import GridValueFunction
+from reachcli.rollout import rollout_costs
+from reachcli.valuefn import GridValueFunction, ValueFunction
 from systems import Drone2D
 
 
@@ -24,17 +26,32 @@ def truth():
     return GridValueFunction(s, [a.numpy() for a in g.axes], times, values)
 
 
-class Shifted:
+class Shifted(ValueFunction):
     """A value function that is the truth plus a constant: optimistic by ``shift``, same policy."""
 
     def __init__(self, vf, shift):
-        self.vf, self.shift, self.system = vf, shift, vf.system
+        self.vf, self.shift, self.system, self.device = vf, shift, vf.system, vf.device
 
     def value(self, t, x):
         return self.vf.value(t, x) + self.shift
 
     def safe_control(self, t, x):
         return self.vf.safe_control(t, x)
+
+
+class Boundary(ValueFunction):
+    """V = l(x) at every time: grad V = grad l (the policy that pushes l up)."""
+
+    def __init__(self, system):
+        self.system, self.device = system, torch.device("cpu")
+
+    def value(self, t, x):
+        return self.system.boundary(torch.as_tensor(x))
+
+    def gradient(self, t, x):
+        xg = torch.as_tensor(x).detach().requires_grad_(True)
+        v = self.value(t, xg).sum()
+        return torch.autograd.grad(v, xg)[0] if v.requires_grad else torch.zeros_like(xg)  # l may ignore x
 
 
 def small(**kw):
@@ -52,17 +69,17 @@ def test_planted_violations_raise_delta_to_zero_violations(truth):
     s = Drone2D()
     res = ver.scenario(s, Shifted(truth, 0.3), small(), torch.Generator().manual_seed(0), "cpu", log=lambda m: None)
     rounds = res["rounds"]
-    assert rounds[0]["violations"] > 20  # round 1 samples the whole box (delta = -inf)
+    assert rounds[0]["violations"] > 20 and rounds[0]["delta"] is None  # round 1 samples the whole box
     assert rounds[-1]["violations"] == 0 and res["converged"]
-    assert res["delta"] >= 0.25  # delta climbs back over (most of) the planted shift
-    for a, b in zip(rounds[:-1], rounds[1:], strict=True):  # each round's worst violator sets the next round's delta
+    assert res["verified"].kind == "level" and res["verified"].delta >= 0.25  # delta climbs back over the shift
+    for a, b in zip(rounds[:-1], rounds[1:], strict=True):  # each round's worst violator sets the next one's delta
         w = a["violator_values"]
         assert b["delta"] == pytest.approx(w["worst"]) and w["worst"] >= w["q99"] >= w["q90"] >= w["median"]
     assert rounds[-1]["violator_values"] is None
     assert res["recheck"]["violations"] == 0 and res["guarantee_holds"]
     # the honest value function needs far less correction than the planted optimism
     honest = ver.scenario(s, truth, small(), torch.Generator().manual_seed(0), "cpu", log=lambda m: None)
-    assert honest["delta"] < res["delta"] - 0.15
+    assert honest["verified"].delta < res["verified"].delta - 0.15
 
 
 def direct_beta_quantile(q, a, b, n=200001):
@@ -86,32 +103,35 @@ def test_conformal_curve_is_monotone(truth):
     s = Drone2D()
     res = ver.conformal(s, Shifted(truth, 0.3), small(), torch.Generator().manual_seed(1), "cpu",
                         log=lambda m: None)
-    eps = [c["epsilon"] for c in res["curve"]]
-    vol = [c["volume"] for c in res["curve"]]
-    deltas = [c["delta"] for c in res["curve"]]
+    whole, *levels = res["curve"]
+    assert whole["set"] == "whole_box" and whole["delta"] is None and whole["volume"] == 1.0
+    eps = [c["epsilon"] for c in levels]
+    vol = [c["volume"] for c in levels]
+    deltas = [c["delta"] for c in levels]
     assert deltas == sorted(deltas) and len(eps) == 30
-    assert all(a >= b for a, b in zip(eps, eps[1:], strict=False))  # a higher delta never loosens eps
     assert all(a >= b for a, b in zip(vol, vol[1:], strict=False))
+    assert whole["epsilon"] > 0.05  # the box as a whole violates too often
     assert res["guarantee_holds"] and res["epsilon_at_delta"] <= 0.05
-    assert res["delta"] > 0.0  # the planted optimism needs a positive correction
+    assert res["verified"].kind == "level" and res["verified"].delta > 0.0  # the optimism needs a correction
 
 
 def test_ground_truth_against_itself(truth):
     s = Drone2D()
-    m = ver.compare(s, truth, truth, 0.0, 5000, torch.Generator().manual_seed(2), "cpu")
+    at0 = ver.Verified("level", 0.0)
+    m = ver.compare(s, truth, truth, at0, 5000, torch.Generator().manual_seed(2), "cpu")
     assert m["mse"] == 0.0 and m["fp_rate"] == 0.0 and m["fn_rate"] == 0.0
     assert m["recovered_volume"] == m["true_volume"] > 0.1
-    sl = ver.compare(s, truth, truth, 0.0, 5000, torch.Generator().manual_seed(2), "cpu", {"K": 12.0})
+    sl = ver.compare(s, truth, truth, at0, 5000, torch.Generator().manual_seed(2), "cpu", {"K": 12.0})
     assert sl["true_volume"] > m["true_volume"]  # full authority: a larger safe set
-    shifted = ver.compare(s, Shifted(truth, 0.3), truth, 0.0, 5000, torch.Generator().manual_seed(2), "cpu")
+    shifted = ver.compare(s, Shifted(truth, 0.3), truth, at0, 5000, torch.Generator().manual_seed(2), "cpu")
     assert shifted["mse"] == pytest.approx(0.09, rel=1e-4) and shifted["fp_rate"] > 0.05
 
 
 def test_verify_stage_and_plots(tmp_path):
     from reachcli import stages
     from reachcli.config import load_config
+    from reachcli.load import load_value_function
     from reachcli.plots import plot_slice, plot_training
-    from reachcli.valuefn import load_value_function
 
     cfg = load_config(__import__("conftest").PIPELINE, "smoke")
     stages.gen_mpc(cfg, tmp_path / "mpc.h5")
@@ -121,8 +141,8 @@ def test_verify_stage_and_plots(tmp_path):
     report = stages.verify(cfg, tmp_path / "pretrain.pt", tmp_path / "verify.json", None, tmp_path / "gt.h5",
                            log=lambda m: None)
     on_disk = json.loads((tmp_path / "verify.json").read_text())
-    for key in ("delta", "learned_volume", "recovered_volume", "epsilon", "beta", "method", "rounds",
-                "scenario_samples", "ground_truth", "slices"):
+    for key in ("verified_set", "delta", "learned_volume", "recovered_volume", "epsilon", "beta", "method", "rounds",
+                "scenario_samples", "ground_truth", "slices", "curve"):
         assert key in on_disk
     assert on_disk["epsilon"] == 0.05 and report["method"] == "scenario"
     assert "K=12" in on_disk["slices"] and "mse" in on_disk["ground_truth"]
@@ -132,36 +152,6 @@ def test_verify_stage_and_plots(tmp_path):
     t = plot_training([tmp_path / "pretrain.metrics.jsonl"], tmp_path / "plots" / "t.png")
     for f in (p, t):
         assert f.stat().st_size > 10_000 and f.read_bytes()[:4] == b"\x89PNG"
-
-
-class Recorder:
-    """The truth's policy, remembering every state the policy was asked at."""
-
-    def __init__(self, vf):
-        self.vf, self.system, self.seen = vf, vf.system, []
-
-    def value(self, t, x):
-        return self.vf.value(t, x)
-
-    def safe_control(self, t, x):
-        self.seen.append(x.clone())
-        return self.vf.safe_control(t, x)
-
-
-def test_plot_rollouts_are_verify_rollouts(truth):
-    from reachcli.plots import policy_rollouts
-
-    s = truth.system
-    lo, hi = s.state_bounds[:, 0], s.state_bounds[:, 1]
-    x0 = s.sample_states(64, torch.Generator().manual_seed(3))
-    x0[:16, 1] = hi[1] - 0.05  # fast climbers at the box's vz edge: the closed loop leaves the box
-    rec = Recorder(truth)
-    path, cost = policy_rollouts(s, rec, x0, 0.0, 0.05, "euler")
-    seen = torch.cat(rec.seen)
-    assert bool(((seen >= lo) & (seen <= hi)).all())  # the network is never asked outside its box
-    assert bool((torch.as_tensor(path) > hi).any())  # ... although the trajectories leave it
-    want = ver.rollout_costs(s, truth, x0, 0.05, method="euler")
-    assert np.allclose(cost, want.numpy(), atol=1e-6)
 
 
 def test_reach_problem_planted_optimism_lowers_delta():
@@ -176,7 +166,124 @@ def test_reach_problem_planted_optimism_lowers_delta():
     truth = GridValueFunction(s, [a.numpy() for a in g.axes], times, values)
     res = ver.scenario(s, Shifted(truth, -0.3), small(), torch.Generator().manual_seed(3), "cpu", log=lambda m: None)
     assert res["rounds"][0]["violations"] > 20 and res["rounds"][-1]["violations"] == 0
-    assert res["delta"] <= -0.2  # delta falls back under (most of) the planted shift
+    assert res["verified"].delta <= -0.2  # delta falls back under (most of) the planted shift
     assert res["guarantee_holds"]
-    vols = ver.volumes(s, Shifted(truth, -0.3), res["delta"], 20000, torch.Generator().manual_seed(4), "cpu")
+    vols = ver.volumes(s, Shifted(truth, -0.3), res["verified"], 20000, torch.Generator().manual_seed(4), "cpu")
     assert vols["recovered_volume"] < vols["learned_volume"]
+
+
+# ---- the defects of a verification that claimed too much --------------------------------------------
+def test_conformal_eps_is_conditional_on_the_verified_set():
+    """1e6 uniform samples, a set of 25% of the box with 600 violations inside: P(violation | set) is bounded by
+    3.3e-3, which fails eps = 1e-3; dividing by all 1e6 samples (P(set and violation)) gave 8.2e-4 and passed."""
+    g = torch.Generator().manual_seed(0)
+    n = 1_000_000
+    v = torch.rand(n, generator=g, dtype=torch.float64) * 4.0 - 3.0  # V > 0 on a quarter of the samples
+    inside = torch.nonzero(v > 0).squeeze(1)
+    bad = v < -1.0  # deep in the learned unsafe set the rollouts fail (so the whole box is no candidate)
+    bad[inside[torch.randperm(len(inside), generator=g)[:600]]] = True
+    curve = ver.conformal_curve(Drone2D(), v, bad, levels=20, beta=1e-16)
+    at0 = next(c for c in curve if c["set"] == "level" and c["delta"] == 0.0)
+    assert at0["in_set"] == pytest.approx(250_000, rel=0.01) and at0["violations"] == 600
+    assert at0["epsilon"] > 3.3e-3 > 1e-3  # conditional, with beta split over the 21 candidates
+    assert ver.epsilon_bound(600, n, 1e-16) < 1e-3  # what dividing by every sample would have claimed
+    # the violators are spread evenly through the set: no super-level set of it is safer, none passes
+    assert ver.choose(curve, 1e-3) == ver.Verified("empty")
+    assert ver.choose(curve, 5e-3) == ver.Verified("level", 0.0)
+
+
+def test_a_fully_verified_box_is_the_whole_box(tmp_path):
+    """l > 0 along every trajectory and a braking policy: no rollout fails, so the whole box is verified (it
+    was reported as an empty set with delta null)."""
+    from toy_systems import FarWall
+
+    from reachcli import stages
+    from reachcli.artifacts import system_attrs, write_groundtruth
+    from reachcli.config import load_config
+
+    s = FarWall()
+    res = ver.scenario(s, Boundary(s), small(), torch.Generator().manual_seed(0), "cpu", log=lambda m: None)
+    assert res["rounds"][0]["violations"] == 0 and res["verified"] == ver.Verified("whole_box")
+    assert res["guarantee_holds"]
+    vols = ver.volumes(s, Boundary(s), res["verified"], 5000, torch.Generator().manual_seed(1), "cpu")
+    assert vols["recovered_volume"] == 1.0
+    # through the stage: V = l stored as a value function on a grid
+    axes = [np.linspace(-1.0, 2.0, 31), np.linspace(-2.0, 2.0, 41)]
+    x1 = np.broadcast_to(axes[0][:, None], (31, 41))
+    write_groundtruth(tmp_path / "v.h5", axes, np.array([1.0, 0.0]), np.stack([x1 + 10.0] * 2),
+                      {"system": "toy_systems:FarWall", **system_attrs(s)})
+    cfg = load_config(None, None, ["verify.epsilon=0.05", "verify.beta=0.001", "verify.dt=0.01",
+                                   "verify.volume_samples=5000", "verify.candidate_batch=5000"],
+                      system="toy_systems:FarWall")
+    report = stages.verify(cfg, tmp_path / "v.h5", tmp_path / "verify.json", log=lambda m: None)
+    on_disk = json.loads((tmp_path / "verify.json").read_text())
+    assert on_disk["verified_set"] == "whole_box" and on_disk["delta"] is None
+    assert on_disk["recovered_volume"] == 1.0 and report["guarantee_holds"]
+
+
+def test_a_diverging_rollout_is_a_violation():
+    """dx = x^3 escapes to infinity while l = 1: the non-finite states make every rollout a violation (NaN
+    compared as safe before)."""
+    from toy_systems import Blowup
+
+    s = Blowup()
+    x0 = s.sample_states(50, torch.Generator().manual_seed(0))
+    cost = rollout_costs(s, Boundary(s), x0, 0.01)
+    assert bool(torch.isnan(cost).all())
+    assert bool(ver.violations(s, Boundary(s), x0, small()).all())
+    assert bool(s.is_violation(torch.tensor([math.nan, math.inf, -math.inf])).all())
+    assert DoubleIntegratorReach().is_violation(torch.tensor([math.nan, -math.inf, -1.0])).tolist() == [True, True,
+                                                                                                         False]
+
+
+def DoubleIntegratorReach():
+    from toy_systems import DoubleIntegrator
+
+    return DoubleIntegrator("reach")
+
+
+def test_an_empty_verified_set_holds_no_guarantee():
+    """Every rollout of the blow-up fails and V = 1 everywhere: no level has a sample above it, the set is
+    empty, and an empty set guarantees nothing (it reported guarantee_holds true)."""
+    from toy_systems import Blowup
+
+    s = Blowup()
+    res = ver.scenario(s, Boundary(s), small(), torch.Generator().manual_seed(0), "cpu", log=lambda m: None)
+    assert res["verified"].kind == "empty" and not res["guarantee_holds"]
+    vols = ver.volumes(s, Boundary(s), res["verified"], 1000, torch.Generator().manual_seed(1), "cpu")
+    assert vols["recovered_volume"] == 0.0 and vols["learned_volume"] == 1.0
+
+
+@pytest.mark.parametrize("key", ["verify.dt", "finetune.dt"])
+def test_a_step_that_does_not_divide_the_horizon_is_refused(key):
+    """T = 1.2: dt 0.007 is 171.4 steps; the rollouts would cover [0, 1.197] or [0, 1.204] instead of [0, T]."""
+    from reachcli.config import load_config
+    from reachcli.errors import ReachError
+    from reachcli.stages import build_system
+
+    cfg = load_config(__import__("conftest").PIPELINE, "smoke", [f"{key}=0.007"])
+    with pytest.raises(ReachError, match=rf"config key '{key}' = 0.007 does not divide the horizon T = 1.2"):
+        build_system(cfg)
+    build_system(load_config(__import__("conftest").PIPELINE, "smoke", [f"{key}=0.004"]))  # 300 steps: fine
+
+
+def test_plot_rollouts_use_the_verify_step_and_integrator(tmp_path, monkeypatch):
+    """The plotted closed loop is verify's: verify.dt and verify.integrator (it was a fixed dt 0.01 and RK4)."""
+    from reachcli import plots, stages
+    from reachcli.config import load_config
+
+    cfg = load_config(__import__("conftest").PIPELINE, "smoke", ["verify.dt=0.024", "verify.integrator=euler",
+                                                                  "pretrain.steps=2"])
+    stages.gen_mpc(cfg, tmp_path / "mpc.h5")
+    stages.bootstrap(cfg, tmp_path / "mpc.h5", tmp_path / "boot.h5")
+    stages.pretrain(cfg, tmp_path / "boot.h5", tmp_path / "pretrain.pt")
+    seen = []
+    real = plots.policy_rollout
+
+    def spy(system, vf, x0, t0, dt, method="euler", keep_path=False):
+        seen.append((dt, method))
+        return real(system, vf, x0, t0, dt, method, keep_path)
+
+    monkeypatch.setattr(plots, "policy_rollout", spy)
+    stages.plot(cfg, tmp_path / "pretrain.pt", tmp_path / "plots", "z", "vz", {"K": 12.0}, rollouts=4)
+    assert seen == [(0.024, "euler")]

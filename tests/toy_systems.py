@@ -76,3 +76,40 @@ class Pendulum(ControlAffineSystem):
 
     def boundary(self, x: torch.Tensor) -> torch.Tensor:
         return 1.0 - x[..., 0].abs()
+
+
+class FarWall(DoubleIntegrator):
+    """The double integrator with its wall at x1 = -10: no state of the box can reach it within T (l > 0 on
+    every trajectory from the box), so a braking policy verifies the whole box."""
+
+    name = "far_wall"
+
+    def boundary(self, x: torch.Tensor) -> torch.Tensor:
+        return x[..., 0] + 10.0
+
+
+class Blowup(ControlAffineSystem):
+    """dx = x^3 from x in [1, 2]: every trajectory escapes to infinity before T = 1 (at 1 / (2 x0^2)), while
+    l = 1 stays finite and positive; only a check of the states themselves sees the failure."""
+
+    name = "blowup"
+    state_names = ("x",)
+    control_names = ("u",)
+    horizon = 1.0
+
+    @property
+    def state_bounds(self) -> torch.Tensor:
+        return torch.tensor([[1.0, 2.0]], dtype=torch.float64)
+
+    @property
+    def control_bounds(self) -> torch.Tensor:
+        return torch.tensor([[-1.0, 1.0]], dtype=torch.float64)
+
+    def open_loop_dynamics(self, x: torch.Tensor) -> torch.Tensor:
+        return x**3
+
+    def control_jacobian(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.zeros_like(x).unsqueeze(-1)
+
+    def boundary(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.ones_like(x[..., 0])

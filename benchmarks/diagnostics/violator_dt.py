@@ -1,9 +1,10 @@
-"""Are verify's deep violators artefacts of its time step? Re-roll them at finer and coarser steps.
+r"""Are verify's deep violators artefacts of its time step? Re-roll them at finer and coarser steps.
 
 Draws uniform states, keeps those with sign * V(x, 0) above --depth, rolls the learned safe policy out
 with the pipeline's verify settings, and rolls each violator out again at other (integrator, dt) pairs:
 if they still violate at a fine step, the control hold of the verify's dt is not what sets delta. Run:
-    .venv/bin/python benchmarks/violator_dt.py quadrotor cpu-seed1 --checkpoint finetune-pool4r.pt --depth 0.2
+    .venv/bin/python benchmarks/diagnostics/violator_dt.py quadrotor cpu-seed1 \
+        --checkpoint finetune-pool4r.pt --depth 0.2
 """
 
 from __future__ import annotations
@@ -12,8 +13,8 @@ import time
 
 from runs import deep_state_parser, deep_violators, open_run
 
-from reachcli import verify as ver
-from reachcli.valuefn import load_value_function
+from reachcli.load import load_value_function
+from reachcli.rollout import rollout_costs
 
 OTHERS = [("rk4", 0.005), ("rk4", 0.0025), ("euler", 0.005), ("euler", 0.0025), ("rk4", 0.02)]
 
@@ -32,8 +33,8 @@ def main() -> None:
     xb = x[bad]
     print("their V:", " ".join(f"{float(u):.3f}" for u in v[bad]))
     for method, dt in OTHERS:
-        cost = ver.rollout_costs(s, vf, xb, dt, vc.chunk, method)
-        still = ver.is_violation(s, cost)
+        cost = rollout_costs(s, vf, xb, dt, vc.chunk, method)
+        still = s.is_violation(cost)
         print(f"  {method} dt {dt}: {int(still.sum())} of {xb.shape[0]} still violate; trajectory costs "
               + " ".join(f"{float(c):+.3f}" for c in cost))
 

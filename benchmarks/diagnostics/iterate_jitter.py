@@ -4,7 +4,7 @@ Continues the finetune (PDE + lambda x data on one of its label sets, at a fixed
 and reports, every few steps, how far the iterate moved and its error against the exact V, then the
 error of the mean of the last half of the snapshots: if averaging does not lower the band's error, the
 error is not the optimiser's jitter. Run (after a pubsub finetune):
-    .venv/bin/python benchmarks/iterate_jitter.py pubsub cpu finetune.pt finetune.labels-0.h5 --lr 6.4e-6
+    .venv/bin/python benchmarks/diagnostics/iterate_jitter.py pubsub cpu finetune.pt finetune.labels-0.h5 --lr 6.4e-6
 """
 
 from __future__ import annotations
@@ -14,8 +14,12 @@ import argparse
 import torch
 from runs import error_stats, open_run
 
-from reachcli import stages, train
-from reachcli.valuefn import NetworkValueFunction, load_value_function
+from reachcli import train
+from reachcli.artifacts import read_labels
+from reachcli.checkpoint import TrainState, load_checkpoint
+from reachcli.load import load_value_function
+from reachcli.model import build_model
+from reachcli.valuefn import NetworkValueFunction
 
 
 def main() -> None:
@@ -34,16 +38,16 @@ def main() -> None:
     zero = torch.zeros(x.shape[0])
     w = gt.value(zero, x)
     band = w.abs() < 0.05
-    ck = train.load_checkpoint(d / a.checkpoint)
-    model = train.build_model(s, cfg.model, "cpu")
+    ck = load_checkpoint(d / a.checkpoint)
+    model = build_model(s, cfg.model, "cpu")
     model.load_state_dict(ck["model"])
     opt = train.make_optimizer(model, a.lr)
     if ck.get("optimizer"):
         opt.load_state_dict(ck["optimizer"])
     for group in opt.param_groups:
         group["lr"] = a.lr
-    state = train.TrainState(phase="finetune", lam=float(ck["lambda"]))
-    labels = stages._labels(d / a.labels, s, "cpu")
+    state = TrainState(phase="finetune", lam=float(ck["lambda"]))
+    labels = train.Labels(read_labels(d / a.labels, s), "cpu")
     gen = torch.Generator().manual_seed(123)
 
     def report(tag: str, v: torch.Tensor) -> None:

@@ -6,8 +6,8 @@ violator: its learned V, the true V and the true value's own policy outcome wher
 given, the pipeline's MPC label from the state (--mpc: is there a safe/reaching trajectory at all?),
 l(x) and the state's largest coordinates, and which coordinates the rollout pushed out of the training
 box before it failed (there the network only sees the clipped state). Run (after make pubsub, make quadrotor):
-    .venv/bin/python benchmarks/violators.py pubsub cpu --depth 0.1 --truth
-    .venv/bin/python benchmarks/violators.py quadrotor cpu --depth 2.0 --mpc
+    .venv/bin/python benchmarks/diagnostics/violators.py pubsub cpu --depth 0.1 --truth
+    .venv/bin/python benchmarks/diagnostics/violators.py quadrotor cpu --depth 2.0 --mpc
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ from __future__ import annotations
 import torch
 from runs import deep_state_parser, deep_violators, open_run
 
-from reachcli import mpc
-from reachcli import verify as ver
-from reachcli.valuefn import load_value_function
+from reachcli.labels import mpc
+from reachcli.load import load_value_function
+from reachcli.rollout import policy_step, rollout_costs
 
 
 class ZeroedGradient:
@@ -42,7 +42,7 @@ def box_exits(s, vf, x0: torch.Tensor, dt: float, method: str) -> tuple[torch.Te
     over = torch.zeros_like(x0)
     fail = torch.full((n,), float(s.horizon))
     for k in range(steps):
-        x = ver.policy_step(s, vf, k * dt, x, dt, method)
+        x = policy_step(s, vf, k * dt, x, dt, method)
         o = torch.maximum(x - sb[:, 1], sb[:, 0] - x).clamp_min(0.0)
         first_out = torch.where((o > 0) & first_out.isinf(), torch.full_like(o, (k + 1) * dt), first_out)
         over = torch.maximum(over, o)
@@ -70,7 +70,7 @@ def main() -> None:
     xb, vb, cb = x[bad], v[bad], cost[bad]
     if a.zero_grad:  # all the deep states again: the zeroed policy may fail where the learned one did not
         alt = ZeroedGradient(vf, [s.state_names.index(nm) for nm in a.zero_grad.split(",")])
-        bad_alt = ver.is_violation(s, ver.rollout_costs(s, alt, x, vc.dt, vc.chunk, vc.integrator))
+        bad_alt = s.is_violation(rollout_costs(s, alt, x, vc.dt, vc.chunk, vc.integrator))
         print(f"with dV/d({a.zero_grad}) = 0 in the policy: {int(bad_alt.sum())} violate "
               f"({int((bad_alt & bad).sum())} of the {int(bad.sum())} above, {int((bad_alt & ~bad).sum())} new)")
     first_out, over, fail = box_exits(s, vf, xb, vc.dt, vc.integrator)
@@ -87,7 +87,7 @@ def main() -> None:
     if a.truth:
         gt = load_value_function(d / "groundtruth.h5")
         extra["V true"] = gt.value(torch.zeros(xb.shape[0]), xb)
-        extra["min l (true policy)"] = ver.rollout_costs(s, gt, xb, vc.dt, vc.chunk, vc.integrator)
+        extra["min l (true policy)"] = rollout_costs(s, gt, xb, vc.dt, vc.chunk, vc.integrator)
         cols += list(extra)
     if a.mpc:
         steps = torch.full((xb.shape[0],), int(round(s.horizon / cfg.mpc.dt)), dtype=torch.long)

@@ -3,8 +3,8 @@
 A ceiling for the pipeline: supervised L1 on exact values at t = 0, Adam with a cosine decay to zero, so
 the result is a converged fit of this network size after this many steps. The error in the band
 |V| < 0.1 is what the verify's delta has to cut below. Run (after make pubsub):
-    .venv/bin/python benchmarks/value_fit_ceiling.py pubsub cpu --steps 6000
-    .venv/bin/python benchmarks/value_fit_ceiling.py pubsub cpu --steps 20000
+    .venv/bin/python benchmarks/diagnostics/value_fit_ceiling.py pubsub cpu --steps 6000
+    .venv/bin/python benchmarks/diagnostics/value_fit_ceiling.py pubsub cpu --steps 20000
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ import time
 import torch
 from runs import error_stats, open_run
 
+from reachcli.load import load_value_function
 from reachcli.model import ValueNetwork
-from reachcli.valuefn import load_value_function
 
 
 def main() -> None:

@@ -4,7 +4,7 @@ Trains pretrain + an 8,000-step curriculum from artifacts/quadrotor/cpu/boot.h5 
 items, then rolls the learned safe policy out (dt 0.01, RK4) from the first 1,000 full-horizon MPC
 states of artifacts/quadrotor/cpu/mpc.h5 and prints the fraction that stays safe, and the fraction
 the MPC keeps safe but the policy does not. Run (after make quadrotor):
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/quadrotor_policy_check.py NAME [model.omega=10 ...]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/diagnostics/quadrotor_policy_check.py NAME [model.omega=10 ...]
 """
 
 from __future__ import annotations
@@ -17,12 +17,12 @@ import numpy as np
 import torch
 
 from reachcli import stages
-from reachcli import verify as ver
 from reachcli.artifacts import read_labels
 from reachcli.config import load_config
-from reachcli.valuefn import load_value_function
+from reachcli.load import load_value_function
+from reachcli.rollout import rollout_costs
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CASE = ROOT / "artifacts" / "quadrotor" / "cpu"
 
 
@@ -43,7 +43,7 @@ def main() -> None:
     x, y = torch.as_tensor(lab.x[keep][:1000]), torch.as_tensor(lab.v[keep][:1000])
     for f in ("pre.pt", "cur.pt"):
         vf = load_value_function(d / f)
-        cost = ver.rollout_costs(s, vf, x, 0.01, 100000, "rk4")
+        cost = rollout_costs(s, vf, x, 0.01, 100000, "rk4")
         safe = cost > 0
         print(f"{name} {f}: policy safe {float(safe.float().mean()):.3f}, MPC safe but policy fails "
               f"{float(((y > 0) & ~safe).float().mean()):.3f}, ({(time.time() - t0) / 60:.1f} min)", flush=True)

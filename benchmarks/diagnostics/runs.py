@@ -11,11 +11,11 @@ from pathlib import Path
 import torch
 
 from reachcli import stages
-from reachcli import verify as ver
 from reachcli.config import Config, load_config
+from reachcli.rollout import rollout_costs
 from systems.base import System
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def open_run(case: str, folder: str) -> tuple[Path, Config, System]:
@@ -50,5 +50,5 @@ def deep_violators(s: System, vf, cfg: Config, draw: int, depth: float, seed: in
     deep = v * s.sign > depth  # avoid: V > 0 is the set; reach: V < 0, sign -1
     x, v = x[deep], v[deep]
     vc = cfg.verify
-    cost = ver.rollout_costs(s, vf, x, vc.dt, vc.chunk, vc.integrator)
-    return x, v, cost, ver.is_violation(s, cost)
+    cost = rollout_costs(s, vf, x, vc.dt, vc.chunk, vc.integrator)
+    return x, v, cost, s.is_violation(cost)

@@ -1,10 +1,11 @@
-"""Learned V minus the exact V by band of the true V (where the verified set's delta is decided).
+r"""Learned V minus the exact V by band of the true V (where the verified set's delta is decided).
 
 A mean offset can be removed by the finetune; the spread and the optimistic tail near V = 0 are
 what the zero-violation scenario scheme has to cut below. A label set (.h5) is checked the same way at
 its own (t, x): how far the MPC labels the network learns from are from the exact V. Run (after make pubsub):
-    .venv/bin/python benchmarks/value_error_bands.py pubsub cpu pretrain.pt curriculum.pt finetune.pt
-    .venv/bin/python benchmarks/value_error_bands.py pubsub cpu boot.h5 curriculum.refine-4.h5 finetune.labels-0.h5
+    .venv/bin/python benchmarks/diagnostics/value_error_bands.py pubsub cpu pretrain.pt curriculum.pt finetune.pt
+    .venv/bin/python benchmarks/diagnostics/value_error_bands.py pubsub cpu \
+        boot.h5 curriculum.refine-4.h5 finetune.labels-0.h5
 With --by-state x0, the states with true |V| < 0.1 are also split by |x0| (where on the boundary the tail is).
 """
 
@@ -16,7 +17,7 @@ import torch
 from runs import error_stats, open_run
 
 from reachcli.artifacts import read_labels
-from reachcli.valuefn import load_value_function
+from reachcli.load import load_value_function
 
 BANDS = [(-1.5, -0.5), (-0.5, -0.2), (-0.2, -0.05), (-0.05, 0.05), (0.05, 0.2), (0.2, 0.5), (0.5, 2.0),
          (2.0, float("inf"))]

@@ -24,37 +24,15 @@ import torch
 
 from reachcli.artifacts import concat_padded
 from reachcli.config import MPCConfig
-from reachcli.errors import ReachError
+from reachcli.errors import ArgumentError, ReachError
+from reachcli.rng import batch_generator
+from reachcli.rollout import clip_to_box, rollout_trajectory, step
 from systems.base import System
 
 INF = float("inf")
 
 
 # ---- building blocks --------------------------------------------------------------------------
-def step(system: System, x: torch.Tensor, u: torch.Tensor, dt: float, method: str = "euler") -> torch.Tensor:
-    """One integration step with the control held, made canonical (angles wrapped, quaternions renormalised).
-
-    ``euler`` is the paper's and the reference's; ``rk4`` (as in the reference's later branch) removes
-    Euler's O(dt) bias, e.g. the 0.12 m by which Euler at dt = 0.02 shortens a 1.2 s free fall.
-    """
-    if method == "euler":
-        return system.wrap_state(x + dt * system.dynamics(x, u))
-    k1 = system.dynamics(x, u)
-    k2 = system.dynamics(x + 0.5 * dt * k1, u)
-    k3 = system.dynamics(x + 0.5 * dt * k2, u)
-    k4 = system.dynamics(x + dt * k3, u)
-    return system.wrap_state(x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4))
-
-
-INTEGRATORS = ("euler", "rk4")
-
-
-def clip_to_box(system: System, x: torch.Tensor) -> torch.Tensor:
-    """States clipped to the box of interest (where a learned value function is queried)."""
-    sb = system.state_bounds.to(x)
-    return torch.maximum(torch.minimum(x, sb[:, 1]), sb[:, 0])
-
-
 def rollout_cost(
     system: System,
     x0: torch.Tensor,
@@ -88,41 +66,6 @@ def rollout_cost(
     if terminal is not None:
         cost = torch.minimum(cost, terminal(x_end))
     return cost
-
-
-def rollout_trajectory(
-    system: System,
-    x0: torch.Tensor,
-    controls: torch.Tensor,
-    steps: torch.Tensor,
-    dt: float,
-    policy: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
-    t0: torch.Tensor | None = None,
-    switch: torch.Tensor | None = None,
-    method: str = "euler",
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """States ``[B, H+1, n]`` and executed controls ``[B, H, m]``, NaN past each state's horizon.
-
-    With ``policy(t, x)``, steps ``h >= switch`` use the policy instead of ``controls``.
-    """
-    b, h_max, _ = controls.shape
-    xs = [x0]
-    us = []
-    x = x0
-    for h in range(h_max):
-        u = controls[:, h, :]
-        if policy is not None and bool((switch <= h).any()):  # no policy query before any state switches
-            t = t0 + h * dt
-            u = torch.where((switch <= h).unsqueeze(-1), policy(t, clip_to_box(system, x)), u)
-        u = system.clamp_control(x, u)
-        x = step(system, x, u, dt, method)
-        us.append(u)
-        xs.append(x)
-    traj_x, traj_u = torch.stack(xs, 1), torch.stack(us, 1)
-    idx = torch.arange(h_max + 1, device=x0.device)
-    traj_x = torch.where((idx[None, :] <= steps[:, None]).unsqueeze(-1), traj_x, math.nan)
-    traj_u = torch.where((idx[None, :h_max] < steps[:, None]).unsqueeze(-1), traj_u, math.nan)
-    return traj_x, traj_u
 
 
 class NoiseSource:
@@ -310,14 +253,6 @@ def solve_batch(
 
 
 # ---- a whole label set, by batches (the unit of sharding) ------------------------------------
-def batch_generator(seed: int, batch: int, device) -> torch.Generator:
-    """An independent RNG per (seed, batch): any shard reproduces its batches of the full run."""
-    state = np.random.SeedSequence([int(seed), int(batch)]).generate_state(2, dtype=np.uint32)
-    g = torch.Generator(device=device)
-    g.manual_seed(int(state[0]) << 32 | int(state[1]))
-    return g
-
-
 def num_batches(cfg: MPCConfig) -> int:
     return int(math.ceil(cfg.num_states / cfg.batch_size))
 
@@ -326,10 +261,10 @@ def shard_batches(cfg: MPCConfig, shard: tuple[int, int]) -> range:
     """The contiguous batches of shard ``i`` of ``n``."""
     i, n = shard
     nb = num_batches(cfg)
-    if not 0 <= i < n:
-        raise ReachError(f"--shard {i}/{n}: the index must be in 0..{n - 1}")
+    if n < 1 or not 0 <= i < n:
+        raise ArgumentError("shard", f"{i}/{n}: the index must be in 0..n-1")
     if n > nb:
-        raise ReachError(f"--shard {i}/{n}: only {nb} MPC batches to share (lower n or mpc.batch_size)")
+        raise ArgumentError("shard", f"{i}/{n}: only {nb} MPC batches to share (lower n or mpc.batch_size)")
     return range(i * nb // n, (i + 1) * nb // n)
 
 
@@ -347,28 +282,6 @@ def horizon_steps(system: System, cfg: MPCConfig, batch: int, size: int, g: torc
     return torch.full((size,), k, dtype=torch.long, device=g.device)
 
 
-def validate(cfg: MPCConfig) -> None:
-    checks = [
-        (cfg.num_states >= 1, "mpc.num_states", "must be >= 1"),
-        (cfg.batch_size >= 1, "mpc.batch_size", "must be >= 1"),
-        (cfg.samples >= 1, "mpc.samples", "must be >= 1"),
-        (cfg.iterations >= 1, "mpc.iterations", "must be >= 1"),
-        (cfg.dt > 0, "mpc.dt", "must be > 0"),
-        (cfg.chunk_states >= 1, "mpc.chunk_states", "must be >= 1"),
-        (cfg.perturbation in ("gaussian", "uniform"), "mpc.perturbation", "must be gaussian or uniform"),
-        (cfg.update in ("best", "weighted"), "mpc.update", "must be best or weighted"),
-        (cfg.horizon_sampling in ("per_batch", "per_state"), "mpc.horizon_sampling",
-         "must be per_batch or per_state"),
-        (0.0 <= cfg.warm_start_fraction <= 1.0, "mpc.warm_start_fraction", "must be in [0, 1]"),
-        (cfg.time_margin >= 0, "mpc.time_margin", "must be >= 0"),
-        (cfg.temperature > 0, "mpc.temperature", "must be > 0"),
-        (cfg.integrator in INTEGRATORS, "mpc.integrator", "must be euler or rk4"),
-    ]
-    for ok, key, why in checks:
-        if not ok:
-            raise ReachError(f"config key '{key}' {why}")
-
-
 def generate(
     system: System,
     cfg: MPCConfig,
@@ -380,17 +293,19 @@ def generate(
     horizon: float | None = None,
     on_progress: Callable[[int], None] | None = None,
 ) -> dict[str, np.ndarray]:
-    """Labels for the given batches (all by default): arrays t, x, v, traj_x, traj_u, traj_t0."""
-    validate(cfg)
+    """Labels for the given batches (all by default): arrays t, x, v, traj_x, traj_u, traj_t0, and
+    ``batch_horizons``, each batch's longest horizon in seconds (ceil(T_b / dt) steps: it can pass T_b)."""
     device = torch.device(device)
     batches = batches if batches is not None else range(num_batches(cfg))
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("t", "x", "v", "traj_x", "traj_u")}
+    horizons = []
     start = time.perf_counter()
     for b in batches:
         g = batch_generator(seed, b, device)
         size = min(cfg.batch_size, cfg.num_states - b * cfg.batch_size)
         x0_all = system.sample_states(size, g, device=device)
         steps_all = horizon_steps(system, cfg, b, size, g, horizon)
+        horizons.append(int(steps_all.max()) * cfg.dt)
         for c in range(0, size, cfg.chunk_states):
             sl = slice(c, c + cfg.chunk_states)
             res = solve_batch(system, x0_all[sl], steps_all[sl], cfg, g, value_fn, t_switch)
@@ -405,5 +320,6 @@ def generate(
     empty = {"t": (0,), "x": (0, n), "v": (0,), "traj_x": (0, 1, n), "traj_u": (0, 0, m)}
     result = {k: concat_padded(v) if v else np.zeros(empty[k], np.float32) for k, v in out.items()}
     result["traj_t0"] = result["t"].copy()
+    result["batch_horizons"] = np.asarray(horizons, dtype=np.float64)
     result["seconds"] = np.float64(time.perf_counter() - start)
     return result

@@ -1,0 +1,80 @@
+"""The stages of a case study, once: the file each writes, the files it reads, the config sections it
+depends on, and the folder a case's artifacts go to.
+
+The CLI's defaults, the summary, the ablation and the Makefile's stamps all read this table. A
+stage's *stamp* (``<folder>/.config/<stage>``) holds the digest of its sections and is rewritten only
+when that digest changes, so ``make`` reruns only the stages whose sections an edit touched.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from reachcli.config import Config
+
+SYSTEM = ("system", "system_params")
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage: its command, its output file in the case folder, the files it reads, its config sections."""
+
+    name: str
+    output: str
+    inputs: tuple[str, ...]
+    sections: tuple[str, ...]
+
+
+STAGES = (
+    Stage("gen-mpc", "mpc.h5", (), SYSTEM + ("seed", "mpc")),
+    Stage("bootstrap", "boot.h5", ("mpc.h5",), SYSTEM + ("bootstrap",)),
+    Stage("pretrain", "pretrain.pt", ("boot.h5",), SYSTEM + ("seed", "model", "train", "pretrain")),
+    # a curriculum refines its labels (mpc, bootstrap); a finetune rolls out its policy labels (mpc.integrator)
+    Stage("curriculum", "curriculum.pt", ("pretrain.pt", "boot.h5"),
+          SYSTEM + ("seed", "model", "train", "curriculum", "mpc", "bootstrap")),
+    Stage("finetune", "finetune.pt", ("curriculum.pt",), SYSTEM + ("seed", "model", "train", "finetune", "mpc",
+                                                                   "bootstrap")),
+    Stage("ground-truth", "groundtruth.h5", (), SYSTEM + ("ground_truth",)),
+    Stage("verify", "verify.json", ("finetune.pt", "groundtruth.h5"), SYSTEM + ("seed", "verify")),
+    Stage("plot", "plots/training.png", ("verify.json", "finetune.pt"), SYSTEM + ("verify",)),
+)
+BY_NAME = {s.name: s for s in STAGES}
+TRAINING = ("pretrain", "curriculum", "finetune")
+
+
+def output(stage: str) -> str:
+    """The file name a stage writes in a case folder."""
+    return BY_NAME[stage].output
+
+
+def stage_digest(config: Config, stage: str) -> str:
+    """The hash of the config sections a stage reads: its artifact is stale when this changes."""
+    return config.digest(BY_NAME[stage].sections)
+
+
+def case_folder(case: str, profile: str | None, seed: int | None = None, root: str | Path = "artifacts") -> Path:
+    """``artifacts/<case>/<profile>[-seed<N>]``: the Makefile's layout (``default`` without a profile)."""
+    name = (profile or "default") + (f"-seed{seed}" if seed is not None else "")
+    return Path(root) / case / name
+
+
+def write_stamps(config: Config, folder: str | Path) -> list[str]:
+    """Rewrite ``<folder>/.config/<stage>`` where the stage's digest changed; the stages whose stamp changed."""
+    d = Path(folder) / ".config"
+    d.mkdir(parents=True, exist_ok=True)
+    data = config.to_dict()
+    changed = []
+    for st in STAGES:
+        text = json.dumps({"digest": stage_digest(config, st.name),
+                           "sections": {k: data[k] for k in st.sections}}, sort_keys=True, indent=1) + "\n"
+        path = d / st.name
+        if path.exists() and path.read_text() == text:
+            continue
+        tmp = path.with_name(f".{st.name}.tmp-{os.getpid()}")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+        changed.append(st.name)
+    return changed

@@ -1,0 +1,111 @@
+"""Text for a researcher: the table of a verify report, and a case folder's summary (time per stage,
+volumes, delta, the conformal curve's eps, MSE and FP rate)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from reachcli.artifacts import read_attrs, read_json
+from reachcli.errors import ReachError
+from reachcli.pipeline import STAGES
+
+
+def _set_text(r: dict) -> str:
+    kind = r.get("verified_set")
+    if kind == "whole_box":
+        return "the whole box (no rollout failed)"
+    if kind == "empty":
+        return "empty (no level meets eps)"
+    return f"V {'>' if r.get('mode', 'avoid') == 'avoid' else '<'} delta = {r['delta']:.5f}"
+
+
+def curve_at(r: dict, eps: float) -> dict | None:
+    """The largest set of the report's conformal curve whose eps meets ``eps``."""
+    for c in r.get("curve") or []:
+        if c["epsilon"] <= eps and c["in_set"] > 0:
+            return c
+    return None
+
+
+def format_report(r: dict) -> str:
+    """The printed table of a verify.json."""
+    good = r.get("good_set", "safe")
+    rows = [("method", r["method"]), ("epsilon / beta", f"{r['epsilon']:g} / {r['beta']:g}"),
+            ("verified set", _set_text(r)), ("guarantee holds", r.get("guarantee_holds")),
+            *([("rounds converged", "no: the last round still had violations; delta moved to their worst, "
+                                    "which only the re-check tested")] if r.get("converged") is False else []),
+            ("learned volume", f"{100 * r['learned_volume']:.2f}%"),
+            ("recovered volume", f"{100 * r['recovered_volume']:.2f}%")]
+    for rd in r.get("rounds", []):
+        where = "whole box" if rd["delta"] is None else f"delta {rd['delta']:.4g}"
+        if rd["violations"] is None:
+            rows.append((f"round {rd['round']}", f"{where}: too few states in {rd['drawn']:,} draws: empty"))
+        else:
+            rows.append((f"round {rd['round']}",
+                         f"{where}: {rd['violations']} violations / {rd['samples']:,} rollouts"))
+    rc = r.get("recheck")
+    if rc and rc.get("violations") is not None:
+        rows.append(("re-check", f"{rc['violations']} violations / {rc['samples']:,} fresh rollouts: "
+                                 f"eps <= {rc['epsilon_bound']:.2e} at confidence 1 - beta"))
+    best = curve_at(r, r["epsilon"])
+    if r.get("curve"):
+        if best is None:
+            txt = f"no set of the curve reaches eps {r['epsilon']:g}"
+        else:
+            where = "the whole box" if best["delta"] is None else f"delta {best['delta']:.4g}"
+            txt = f"eps {best['epsilon']:.2e} at {where}: {100 * best['volume']:.2f}% of the box"
+        rows.append(("conformal curve", f"{txt} ({r.get('curve_source', '')})"))
+    gt = r.get("ground_truth")
+    if gt:
+        rows += [("MSE vs truth", f"{gt['mse']:.4f}"), (f"true {good} volume", f"{100 * gt['true_volume']:.2f}%"),
+                 (f"recovered of true {good}", f"{100 * gt['recovered_of_true']:.2f}%"),
+                 ("FP rate", f"{100 * gt['fp_rate']:.3f}% of the verified set"),
+                 ("FN rate", f"{100 * gt['fn_rate']:.2f}% of the truly {good} states")]
+    for name, sl in r.get("slices", {}).items():
+        txt = f"recovered {100 * sl['recovered_volume']:.2f}%, learned {100 * sl['learned_volume']:.2f}%"
+        if "ground_truth" in sl:
+            g = sl["ground_truth"]
+            txt += f", true {100 * g['true_volume']:.2f}%, MSE {g['mse']:.4f}, FP {100 * g['fp_rate']:.3f}%"
+        rows.append((f"slice {name}", txt))
+    rows.append(("time", f"{r['seconds']:.1f} s"))
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{w}}  {v}" for k, v in rows)
+
+
+def summary(folder: str | Path) -> str:
+    """The table a pipeline ends with: time and a detail per stage, then the verify report's table."""
+    from reachcli.checkpoint import load_checkpoint
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ReachError(f"{folder}: no such folder")
+    rows, total = [], 0.0
+    for st in STAGES:
+        path = folder / st.output
+        if st.name == "plot" or not path.exists():
+            continue
+        if path.suffix == ".h5":
+            a = read_attrs(path)
+            sec = float(a.get("seconds") or (a.get("solver") or {}).get("seconds") or 0.0)
+            extra = f"{a['num_labels']:,} labels" if "num_labels" in a else \
+                f"grid {'x'.join(map(str, a['solver']['grid_shape']))}" + \
+                (f" per pair, {len(a['pairs'])} pairs" if a.get("method") == "decomposition" else "")
+        elif path.suffix == ".pt":
+            ck = load_checkpoint(path)
+            sec = float(ck.get("seconds", 0.0))
+            extra = f"{ck['step']:,} steps, lambda {ck['lambda']:.3g}"
+        else:
+            r = read_json(path)
+            sec = float(r.get("seconds", 0.0))
+            extra = f"{r.get('method')}, verified set {r.get('verified_set')}, delta {r.get('delta')}"
+        total += sec
+        rows.append((st.name, sec, extra))
+    lines = [f"{'stage':<14} {'seconds':>9}  detail"]
+    lines += [f"{what:<14} {sec:>9.1f}  {extra}" for what, sec, extra in rows]
+    lines.append(f"{'total':<14} {total:>9.1f}  ({total / 60:.1f} min)")
+    vj = folder / "verify.json"
+    if vj.exists():
+        from reachcli.stages.evaluate import read_report
+
+        lines += ["", format_report(read_report(vj))]
+    return "\n".join(lines)

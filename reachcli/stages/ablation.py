@@ -1,0 +1,109 @@
+"""The paper's Table III: the pipeline with one training stage left out, each variant trained and verified.
+
+A variant is a name and ``--set`` overrides. Every variant trains from the case's own ``boot.h5`` and is
+verified against its ``groundtruth.h5`` (both made first if missing). A variant's stage whose config
+sections and inputs are the full pipeline's is not retrained: its file is copied from the full
+variant (training is deterministic for a seed), e.g. "no finetuning" verifies the full curriculum.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from reachcli.checkpoint import load_checkpoint, metrics_path
+from reachcli.config import Config
+from reachcli.errors import ArgumentError
+from reachcli.pipeline import output, stage_digest
+from reachcli.stages import data, evaluate, training
+
+VARIANTS = {
+    "full": [],
+    "no refinement": ["curriculum.refine=false"],
+    "no pretraining": ["pretrain.steps=0"],
+    "no finetuning": ["finetune.steps=0"],
+    "no time curriculum": ["curriculum.time_curriculum=false"],
+}
+PAPER = "paper (vertical drone): full 24.62%, no finetuning 24.37%, no pretraining 24.00%, no time curriculum " \
+        "23.50%; no refinement 20.04% (MSE 0.2285)"
+
+
+def _reuse(cfg: Config, full_cfg: Config, d: Path, full: Path) -> None:
+    """Copy the full variant's training files that this variant would make the same (same sections and inputs)."""
+    same = True
+    for stage in ("pretrain", "curriculum", "finetune"):
+        same = same and stage_digest(cfg, stage) == stage_digest(full_cfg, stage)
+        src, dst = full / output(stage), d / output(stage)
+        if same and src.exists() and not dst.exists():
+            shutil.copy2(src, dst)
+            if metrics_path(src).exists():
+                shutil.copy2(metrics_path(src), metrics_path(dst))
+
+
+def _train_and_verify(cfg: Config, base: Path, d: Path, log) -> dict:
+    boot = base / output("bootstrap")
+    init = None
+    if cfg.pretrain.steps > 0:
+        init = d / output("pretrain")
+        if not init.exists():
+            training.pretrain(cfg, boot, init)
+    cur = d / output("curriculum")
+    if not cur.exists():
+        training.curriculum(cfg, boot, init, cur)
+    model = cur
+    if cfg.finetune.steps > 0:
+        model = d / output("finetune")
+        if not model.exists():
+            training.finetune(cfg, cur, model)
+    vj = d / output("verify")
+    if vj.exists() and vj.stat().st_mtime > model.stat().st_mtime:  # a rerun verifies only what changed
+        return evaluate.read_report(vj)
+    return evaluate.verify(cfg, model, vj, None, base / output("ground-truth"), log=log)
+
+
+def ablation(make_config: Callable[[list[str]], Config], base: str | Path, variants: list[str] | None = None,
+             log=print) -> list[dict]:
+    """Train and verify each variant under ``base/ablation/<variant>``; a row per variant."""
+    base = Path(base)
+    names = list(variants or VARIANTS)
+    for name in names:
+        if name not in VARIANTS:
+            raise ArgumentError("variants", f"{name!r}: expected some of {list(VARIANTS)}")
+    full_cfg = make_config([])
+    if not (base / output("bootstrap")).exists():
+        data.gen_mpc(full_cfg, base / output("gen-mpc"))
+        data.bootstrap(full_cfg, base / output("gen-mpc"), base / output("bootstrap"))
+    if not (base / output("ground-truth")).exists():
+        data.ground_truth(full_cfg, base / output("ground-truth"))
+    full = base / "ablation" / "full"
+    rows = []
+    for name in names:
+        cfg = make_config(VARIANTS[name])
+        d = base / "ablation" / name.replace(" ", "_")
+        d.mkdir(parents=True, exist_ok=True)
+        if name != "full":
+            _reuse(cfg, full_cfg, d, full)
+        t0 = time.perf_counter()
+        report = _train_and_verify(cfg, base, d, log)
+        trained = sum(float(load_checkpoint(d / output(s)).get("seconds", 0.0))
+                      for s in ("pretrain", "curriculum", "finetune") if (d / output(s)).exists())
+        first_slice = next(iter(report["slices"].values()), {})
+        rows.append({"variant": name, "recovered": report["recovered_volume"], "mse": report["ground_truth"]["mse"],
+                     "fp": report["ground_truth"]["fp_rate"], "slice": first_slice.get("recovered_volume"),
+                     "verified_set": report["verified_set"], "delta": report["delta"],
+                     "seconds": trained + float(report["seconds"]), "this_run_s": time.perf_counter() - t0})
+    return rows
+
+
+def format_table(rows: list[dict], slice_name: str = "slice") -> str:
+    """The variants' recovered volume, first slice, MSE, FP rate, delta and time."""
+    lines = [f"{'training configuration':<24} {'recovered %':>11} {slice_name + ' %':>9} {'MSE':>8} {'FP %':>6} "
+             f"{'delta':>8} {'time s':>7}"]
+    for r in rows:
+        delta = r["verified_set"] if r["delta"] is None else f"{r['delta']:.4f}"
+        sl = "-" if r["slice"] is None else f"{100 * r['slice']:.2f}"
+        lines.append(f"{r['variant']:<24} {100 * r['recovered']:>11.2f} {sl:>9} {r['mse']:>8.4f} {100 * r['fp']:>6.3f} "
+                     f"{delta:>8} {r['seconds']:>7.0f}")
+    return "\n".join(lines + [PAPER])

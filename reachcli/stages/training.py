@@ -1,0 +1,178 @@
+"""The training stages of Alg. 2 (pretrain, curriculum with its refinements, finetune) and ``refine``.
+
+Each builds the config's network, resumes its own interrupted run (``OUT.partial``) if there is one
+for the same config, and hands the steps to the one loop in :mod:`reachcli.train`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from reachcli import checkpoint as ckpt
+from reachcli import rng, train
+from reachcli.artifacts import read_labels, write_labels
+from reachcli.checkpoint import TrainState
+from reachcli.config import Config
+from reachcli.errors import ArgumentError, ReachError
+from reachcli.labels import policy
+from reachcli.model import build_model
+from reachcli.pipeline import stage_digest
+from reachcli.stages.common import build_system, resolve_device
+from reachcli.valuefn import NetworkValueFunction
+
+
+def _setup(config: Config, out: str | Path, phase: str, lr: float):
+    """System, device, the config's network, Adam, the phase's generator and its interrupted run (or None)."""
+    system, device = build_system(config), resolve_device(config.device)
+    torch.manual_seed(config.seed)
+    model = build_model(system, config.model, device)
+    opt = train.make_optimizer(model, lr)
+    gen = rng.generator(device, rng.stream_seed(config.seed, 1))
+    resume = ckpt.resumable(out, phase, stage_digest(config, phase))
+    return system, device, Path(out), model, opt, gen, resume
+
+
+def _labels(path, system, device) -> train.Labels:
+    return train.Labels(read_labels(path, system), device)
+
+
+def _finish(out: Path) -> Path:
+    ckpt.partial_path(out).replace(out)
+    return out
+
+
+def pretrain(config: Config, inp: str | Path, out: str | Path) -> Path:
+    """Alg. 2 lines 1-4: supervised fit of V_theta to a label set; resumes an interrupted run."""
+    system, device, out, model, opt, gen, ck = _setup(config, out, "pretrain", config.train.lr)
+    labels = _labels(inp, system, device)
+    state = TrainState(phase="pretrain", labels_path=str(inp), parents=[str(inp)])
+    if ck is not None:
+        ckpt.restore(ck, model, opt, None, gen)
+        state = ckpt.train_state(ck)
+    log = train.MetricsLog(ckpt.metrics_path(out), "pretrain", state.step)
+    train.run_phase(config, system, model, opt, None, state, gen, labels, config.pretrain.steps,
+                    ckpt.partial_path(out), log)
+    return _finish(out)
+
+
+def curriculum(config: Config, inp: str | Path | None, init: str | Path | None, out: str | Path,
+               from_time: float | None = None, to_time: float | None = None) -> Path:
+    """Alg. 2 lines 5-16, or one segment of it (``from_time`` > ``to_time``), refining labels in process.
+
+    A segment that ends where a refinement is due leaves it to a ``refine`` job: the next segment
+    takes that job's labels as ``inp``.
+    """
+    system, device, out, model, opt, gen, ck = _setup(config, out, "curriculum", config.train.lr)
+    big_t = float(system.horizon)
+    cc = config.curriculum
+    state = TrainState(phase="curriculum", lam=cc.lambda_init)
+    if ck is not None:
+        ckpt.restore(ck, model, opt, None, gen)
+        state = ckpt.train_state(ck)
+    elif init is not None:
+        ick = ckpt.load_checkpoint(init)
+        ckpt.check_fits(init, ick, system, config.model)
+        ckpt.restore(ick, model, opt, None, gen)
+        if ick["phase"] == "curriculum":
+            state = ckpt.train_state(ick)
+            if state.step >= cc.steps:
+                raise ReachError(f"{init}: its curriculum is already complete (step {state.step} of {cc.steps})")
+        elif ick["phase"] == "pretrain":
+            state.history = [*ick.get("history", []), ["pretrain", int(ick["step"])]]
+            state.labels_path = str(ick.get("labels_path", ""))
+        else:
+            raise ReachError(f"{init}: a {ick['phase']} checkpoint cannot start a curriculum")
+        for g in opt.param_groups:
+            g["lr"] = config.train.lr
+    if from_time is not None:
+        now = train.window_start(config, "curriculum", state.step, big_t)
+        if abs(now - from_time) > big_t / cc.steps + 1e-9:
+            raise ArgumentError("from_time", f"{from_time}: the checkpoint's window starts at t = {now:.4f}")
+    if state.pending_refine and inp is None:
+        raise ArgumentError("input", f"missing: a refinement is due after {init}; give its labels (reach refine)")
+    if ck is None:
+        state.parents = [str(p) for p in (init, inp) if p is not None]
+    if inp is not None:
+        state.labels_path = str(inp)
+        state.pending_refine = False
+    if not state.labels_path and cc.use_data:
+        raise ArgumentError("input", "missing: the curriculum needs a label set")
+    labels = _labels(state.labels_path, system, device) if cc.use_data else None
+    end = cc.steps if to_time is None or to_time <= 0 else train.step_below(config, to_time, big_t)
+    if end <= state.step:
+        raise ArgumentError("to_time", f"{to_time}: the window is already there (step {state.step})")
+
+    def refine_hook(t_now: float, st: TrainState) -> train.Labels:
+        st.refinements += 1
+        path = out.with_name(f"{out.stem}.refine-{st.refinements}.h5")
+        write_labels(path, policy.refinement_labels(config, system, NetworkValueFunction(model), t_now,
+                                                    st.refinements, device, [str(ckpt.partial_path(out))]))
+        st.labels_path = str(path)
+        return _labels(path, system, device)
+
+    log = train.MetricsLog(ckpt.metrics_path(out), "curriculum", state.step)
+    train.run_phase(config, system, model, opt, None, state, gen, labels, end, ckpt.partial_path(out), log,
+                    refine_hook=refine_hook)
+    return _finish(out)
+
+
+def refine(config: Config, init: str | Path, out: str | Path, time_: float | None = None) -> Path:
+    """Standalone refinement: a checkpoint and a window start -> new labels (what curriculum does in process)."""
+    from reachcli.load import load_value_function
+
+    system, device = build_system(config), resolve_device(config.device)
+    ck = ckpt.load_checkpoint(init)
+    ckpt.check_fits(init, ck, system, config.model)
+    big_t = float(system.horizon)
+    if time_ is not None and not 0.0 <= time_ <= big_t:
+        raise ArgumentError("time", f"{time_}: the window start must be in [0, T = {big_t:g}]")
+    t_now = time_ if time_ is not None else train.window_start(config, ck["phase"], int(ck["step"]), big_t)
+    index = int(ck.get("refinements", 0)) + (0 if ck.get("pending_refine") else 1)
+    vf = load_value_function(init, device=device)
+    return write_labels(out, policy.refinement_labels(config, system, vf, t_now, index, device, [str(init)]))
+
+
+def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
+    """Alg. 2 lines 17-18: PDE + lambda x FP-weighted data loss at t = 0, on learned-policy labels."""
+    fc = config.finetune
+    system, device, out, model, opt, gen, ck = _setup(config, out, "finetune", fc.lr)
+    ick = ckpt.load_checkpoint(init)
+    ckpt.check_fits(init, ick, system, config.model)
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, fc.lr_decay)
+    if ck is not None:
+        ckpt.restore(ck, model, opt, sched, gen)
+        state = ckpt.train_state(ck)
+    else:
+        ckpt.restore(ick, model, opt, None, gen)
+        for g in opt.param_groups:
+            g["lr"] = fc.lr
+            g["initial_lr"] = fc.lr
+        sched = torch.optim.lr_scheduler.ExponentialLR(opt, fc.lr_decay)
+        state = TrainState(phase="finetune", lam=float(ick["lambda"]), parents=[str(init)],
+                           history=[*ick.get("history", []), [ick["phase"], int(ick["step"])]])
+
+    def relabel(st: TrainState):
+        index = st.step // fc.relabel_every
+        path = out.with_name(f"{out.stem}.labels-{index}.h5")
+        vf = NetworkValueFunction(model)
+        if not path.exists():
+            write_labels(path, policy.policy_labels(config, system, vf, index, device, [str(init)]))
+        st.labels_path = str(path)
+        labels = _labels(path, system, device)
+        if fc.failure_fraction <= 0.0:
+            return labels
+        pool = out.with_name(f"{out.stem}.failures-{index}.h5")
+        if not pool.exists():  # the network now is the one that drew these labels (also on a resume)
+            previous = out.with_name(f"{out.stem}.failures-{index - 1}.h5") if index else None
+            old = read_labels(previous, system) if previous is not None else None
+            parents = [str(path)] + ([str(previous)] if previous is not None else [])
+            write_labels(pool, policy.failure_pool(config, system, vf, read_labels(path, system), old, parents))
+        return train.MixedLabels(labels, _labels(pool, system, device), fc.failure_fraction)
+
+    labels = relabel(state)
+    log = train.MetricsLog(ckpt.metrics_path(out), "finetune", state.step)
+    train.run_phase(config, system, model, opt, sched, state, gen, labels, fc.steps, ckpt.partial_path(out), log,
+                    relabel_hook=relabel)
+    return _finish(out)
