@@ -7,11 +7,12 @@ VENV := .venv
 REACH := $(VENV)/bin/reach
 STAMP := $(VENV)/.installed
 
-.PHONY: install test lint drone2d drone2d-ablation quadrotor f1tenth pubsub clean-artifacts help
+.PHONY: install test test-fast lint drone2d drone2d-ablation quadrotor f1tenth pubsub dubins3d clean-artifacts help FORCE
 .SECONDARY:
 
 help:
-	@echo "make install | test | drone2d | drone2d-ablation | quadrotor | pubsub | f1tenth  (PROFILE=$(PROFILE) DEVICE=$(DEVICE))"
+	@echo "make install | test | test-fast | drone2d | drone2d-ablation | quadrotor | pubsub | dubins3d | f1tenth"
+	@echo "     (PROFILE=$(PROFILE) DEVICE=$(DEVICE) SEED=$(SEED))"
 
 install: $(STAMP)
 
@@ -28,58 +29,72 @@ test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/pytest
 
+test-fast: $(STAMP)  # everything but the end-to-end pipelines (marked slow): under a minute
+	$(VENV)/bin/pytest -m "not slow"
+
 # ---- the case studies --------------------------------------------------------------------------
-# Pattern rules over artifacts/<case>/<profile>/: the case names pipelines/<case>.yaml and the
-# profile is the folder's name, so `make artifacts/pubsub/smoke/boot.h5` works whatever PROFILE says.
-# A folder named <profile>-seed<N> runs that profile with --seed N (make drone2d SEED=1). The venv
-# is an order-only prerequisite: reinstalling redoes no stage.
+# Pattern rules over artifacts/<case>/<profile>/: the case names its config (pipelines/<case>.yaml, or
+# CONFIG_<case>) and the profile is the folder's name, so `make artifacts/pubsub/smoke/boot.h5` works
+# whatever PROFILE says. A folder named <profile>-seed<N> runs that profile with --seed N (make drone2d
+# SEED=1). Each stage depends on its stamp <folder>/.config/<stage>, which `reach stamp` rewrites only
+# when the config sections that stage reads change (reachcli/pipeline.py): editing the verify section
+# reruns verify and plot, not gen-mpc and training. The venv is an order-only prerequisite.
 .SECONDEXPANSION:
-CASES := drone2d quadrotor pubsub
-GT_CASES := drone2d pubsub# cases with a ground truth (grid or decomposition); the quadrotor has none
+CASES := drone2d quadrotor pubsub dubins3d
+GT_CASES := drone2d pubsub dubins3d# cases with a ground truth (grid or decomposition); the quadrotor has none
+CONFIG_dubins3d := examples/dubins3d.yaml
+CONFIG_OF = $(or $(CONFIG_$(1)),pipelines/$(1).yaml)
 DIR = artifacts/$(1)/$(PROFILE)$(if $(SEED),-seed$(SEED))
 D2 := $(call DIR,drone2d)
 CASE = $(firstword $(subst /, ,$*))
 PD = $(word 2,$(subst /, ,$*))
 PROF = $(firstword $(subst -seed, ,$(PD)))
-YAML = pipelines/$$(firstword $$(subst /, ,$$*)).yaml
-RUN = --config pipelines/$(CASE).yaml --profile $(PROF) --device $(DEVICE) \
+RUN = --config $(call CONFIG_OF,$(CASE)) --profile $(PROF) --device $(DEVICE) \
   $(if $(word 2,$(subst -seed, ,$(PD))),--seed $(word 2,$(subst -seed, ,$(PD))))
+CFG = artifacts/%/.config
 HAS_GT = $$(if $$(filter $$(firstword $$(subst /, ,$$*)),$(GT_CASES)),artifacts/$$*/groundtruth.h5)
 GT_ARG = $(if $(filter $(CASE),$(GT_CASES)),--ground-truth artifacts/$*/groundtruth.h5)
 PLOT_drone2d = --labels artifacts/$*/boot.h5 --x z --y vz --fix K=12
 PLOT_quadrotor = --x px --y py --slice all --rollouts 16
 PLOT_pubsub = --x x0 --y x1 --slice all
+PLOT_dubins3d = --x x --y y --slice all --rollouts 12
 
 $(CASES): %: $$(call DIR,%)/verify.json $$(call DIR,%)/plots/training.png
 	@$(REACH) summary $(call DIR,$@)
 
-artifacts/%/mpc.h5: $(YAML) | $(STAMP)
+FORCE:
+
+$(CFG)/gen-mpc $(CFG)/bootstrap $(CFG)/pretrain $(CFG)/curriculum $(CFG)/finetune $(CFG)/ground-truth \
+$(CFG)/verify $(CFG)/plot: FORCE | $(STAMP)
+	@$(REACH) stamp artifacts/$* $(RUN)
+
+artifacts/%/mpc.h5: $(CFG)/gen-mpc | $(STAMP)
 	$(REACH) gen-mpc $(RUN) --out $@
 
-artifacts/%/boot.h5: artifacts/%/mpc.h5 $(YAML) | $(STAMP)
+artifacts/%/boot.h5: artifacts/%/mpc.h5 $(CFG)/bootstrap | $(STAMP)
 	$(REACH) bootstrap $(RUN) --input $< --out $@
 
-artifacts/%/pretrain.pt: artifacts/%/boot.h5 $(YAML) | $(STAMP)
+artifacts/%/pretrain.pt: artifacts/%/boot.h5 $(CFG)/pretrain | $(STAMP)
 	$(REACH) pretrain $(RUN) --input $< --out $@
 
-artifacts/%/curriculum.pt: artifacts/%/pretrain.pt artifacts/%/boot.h5 | $(STAMP)
+artifacts/%/curriculum.pt: artifacts/%/pretrain.pt artifacts/%/boot.h5 $(CFG)/curriculum | $(STAMP)
 	$(REACH) curriculum $(RUN) --checkpoint $< --input artifacts/$*/boot.h5 --out $@
 
-artifacts/%/finetune.pt: artifacts/%/curriculum.pt | $(STAMP)
+artifacts/%/finetune.pt: artifacts/%/curriculum.pt $(CFG)/finetune | $(STAMP)
 	$(REACH) finetune $(RUN) --checkpoint $< --out $@
 
-artifacts/%/groundtruth.h5: $(YAML) | $(STAMP)
+artifacts/%/groundtruth.h5: $(CFG)/ground-truth | $(STAMP)
 	$(REACH) ground-truth $(RUN) --out $@
 
-artifacts/%/verify.json: artifacts/%/finetune.pt $(HAS_GT) | $(STAMP)
+artifacts/%/verify.json: artifacts/%/finetune.pt $(HAS_GT) $(CFG)/verify | $(STAMP)
 	$(REACH) verify $(RUN) --checkpoint $< $(GT_ARG) --out $@
 
-artifacts/%/plots/training.png: artifacts/%/verify.json | $(STAMP)
+artifacts/%/plots/training.png: artifacts/%/verify.json $(CFG)/plot | $(STAMP)
 	$(REACH) plot $(RUN) --checkpoint artifacts/$*/finetune.pt --verify $< $(GT_ARG) \
 	  $(PLOT_$(CASE)) --out artifacts/$*/plots
 
 drone2d-ablation: $(D2)/boot.h5 $(D2)/groundtruth.h5
-	$(VENV)/bin/python benchmarks/ablation.py --profile $(PROFILE) $(if $(SEED),--seed $(SEED))
+	$(REACH) ablation --config pipelines/drone2d.yaml --profile $(PROFILE) $(if $(SEED),--seed $(SEED))
 
 # ---- case studies of later issues ----------------------------------------------------------
 f1tenth:

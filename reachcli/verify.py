@@ -34,17 +34,26 @@ def scenario_count(epsilon: float, beta: float) -> int:
 
 
 # ---- the Beta quantile, through the binomial tail -------------------------------------------------
+def _log_choose(k: int, n: int) -> np.ndarray:
+    """log C(n, j) for j = 0..min(k, n)."""
+    j = torch.arange(0, min(k, n) + 1, dtype=torch.float64)
+    return (math.lgamma(n + 1) - torch.lgamma(j + 1) - torch.lgamma(n - j + 1)).numpy()
+
+
+def _cdf(logc: np.ndarray, n: int, p: float) -> float:
+    j = np.arange(len(logc), dtype=np.float64)
+    terms = logc + j * math.log(p) + (n - j) * math.log1p(-p)
+    m = terms.max()
+    return float(math.exp(m) * np.exp(terms - m).sum())
+
+
 def binomial_cdf(k: int, n: int, p: float) -> float:
     """P(Binomial(n, p) <= k), summed in log space (stable for n in the millions)."""
     if p <= 0.0:
         return 1.0
     if p >= 1.0:
         return 1.0 if k >= n else 0.0
-    j = np.arange(0, min(k, n) + 1, dtype=np.float64)
-    logc = math.lgamma(n + 1) - np.array([math.lgamma(a + 1) + math.lgamma(n - a + 1) for a in j])
-    terms = logc + j * math.log(p) + (n - j) * math.log1p(-p)
-    m = terms.max()
-    return float(math.exp(m) * np.exp(terms - m).sum())
+    return _cdf(_log_choose(k, n), n, p)
 
 
 def epsilon_bound(k: int, n: int, beta: float) -> float:
@@ -55,10 +64,11 @@ def epsilon_bound(k: int, n: int, beta: float) -> float:
     """
     if n <= 0 or k >= n:
         return 1.0
+    logc = _log_choose(k, n)
     lo, hi = 0.0, 1.0
     for _ in range(200):
         mid = 0.5 * (lo + hi)
-        if binomial_cdf(k, n, mid) > beta:
+        if mid > 0.0 and _cdf(logc, n, mid) > beta:
             lo = mid
         else:
             hi = mid

@@ -34,6 +34,7 @@ def _pipeline(case: str, tmp_path, ground_truth: bool):
     return cfg, p, report
 
 
+@pytest.mark.slow
 def test_quadrotor_smoke_pipeline(tmp_path):
     cfg, p, report = _pipeline("quadrotor", tmp_path, ground_truth=False)
     system = stages.build_system(cfg)
@@ -48,6 +49,7 @@ def test_quadrotor_smoke_pipeline(tmp_path):
     assert out.stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_pubsub_smoke_pipeline_against_its_exact_ground_truth(tmp_path):
     cfg, p, report = _pipeline("pubsub", tmp_path, ground_truth=True)
     system = stages.build_system(cfg)
@@ -70,6 +72,7 @@ def test_pubsub_smoke_pipeline_against_its_exact_ground_truth(tmp_path):
     assert out.stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_ground_truth_of_the_quadrotor_is_refused(tmp_path):
     out = tmp_path / "gt.h5"
     r = reach("ground-truth", "--config", ROOT / "pipelines" / "quadrotor.yaml", "--profile", "smoke", "--out", out)

@@ -25,6 +25,7 @@ def reach(*args, env=None, cwd=None):
 SMOKE = ("--config", PIPELINE, "--profile", "smoke")
 
 
+@pytest.mark.slow
 def test_help_lists_every_stage():
     out = reach("--help")
     assert out.returncode == 0
@@ -34,6 +35,7 @@ def test_help_lists_every_stage():
     assert systems.returncode == 0 and "drone2d" in systems.stdout and "1.2" in systems.stdout
 
 
+@pytest.mark.slow
 def test_smoke_pipeline(tmp_path):
     mpc, boot, gt = tmp_path / "mpc.h5", tmp_path / "boot.h5", tmp_path / "gt.h5"
     r = reach("gen-mpc", *SMOKE, "--out", mpc)
@@ -83,6 +85,7 @@ def test_report_says_when_the_rounds_did_not_converge():
     assert "no: the last round still had violations" in line
 
 
+@pytest.mark.slow
 def test_shards_merge_to_the_unsharded_run(tmp_path):
     full = tmp_path / "full.h5"
     assert reach("gen-mpc", *SMOKE, "--out", full).returncode == 0
@@ -125,12 +128,14 @@ def drone_labels(tmp_path_factory):
     (("verify", *SMOKE, "--method", "magic"), ["--method 'magic'"]),
     (("pretrain", *SMOKE, "--input", "nowhere.h5"), ["nowhere.h5: no such file"]),
 ])
+@pytest.mark.slow
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, args, fragments):
     out = tmp_path / "out.h5"
     one_line_error(reach(*args, "--out", out), *fragments)
     assert not out.exists() and list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_bad_label_sets(tmp_path, drone_labels):
     out = tmp_path / "boot.h5"
     out.write_text("precious")  # an existing artifact is never clobbered by a failed run

@@ -25,6 +25,7 @@ def pubsub3():
     return s, dcp.DecomposedValueFunction(s, axes, times, w, dtype=torch.float64)
 
 
+@pytest.mark.slow
 def test_decomposition_matches_a_direct_3d_grid_solution(pubsub3):
     s, vf = pubsub3
     grid = gt.make_grid(s, _cfg(25, 3, 0.05), "cpu", torch.float64)

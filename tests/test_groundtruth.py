@@ -41,6 +41,7 @@ def test_double_integrator_against_the_analytic_value(mode):
     assert stats["steps"] > 10
 
 
+@pytest.mark.slow
 def test_weno5_beats_first_order_and_converges():
     s = DoubleIntegrator("avoid")
     coarse, _ = solve(s, [81, 71], DOMAIN)
@@ -53,6 +54,7 @@ def test_weno5_beats_first_order_and_converges():
     assert errors(s, eno, 0.0)[1] < 0.02
 
 
+@pytest.mark.slow
 def test_drone2d_points_known_by_hand():
     s = Drone2D()
     # K slices are independent (dK = 0): three of them, on the K values asked about

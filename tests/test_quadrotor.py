@@ -78,12 +78,14 @@ def test_sampled_states_have_unit_quaternions():
     assert torch.allclose(x[:, 3:7].norm(dim=-1), torch.ones(1000), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_exact_failure_function_matches_a_brute_force_disc():
     s = get_system("quadrotor", {"failure": "exact"})
     x = torch.cat([_poses(40, 4, spread=0.3), _poses(40, 5)])  # many discs near or across the axis
     assert torch.allclose(s.boundary(x), brute_force_l(x), atol=2e-3)
 
 
+@pytest.mark.slow
 def test_reference_failure_function_within_its_approximation():
     s = get_system("quadrotor")
     x = torch.cat([_poses(40, 6, spread=0.3), _poses(40, 7)])

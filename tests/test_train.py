@@ -71,6 +71,7 @@ def test_pretraining_fits_the_labels(tmp_path, labels):
     assert ck["phase"] == "pretrain" and ck["step"] == 150 and not (tmp_path / "p.pt.partial").exists()
 
 
+@pytest.mark.slow
 def test_resume_after_a_real_kill(tmp_path, labels):
     sets = ["--set", "pretrain.steps=300", "--set", "train.checkpoint_every=25"]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "REACH_NO_PROGRESS": "1"}
