@@ -33,7 +33,8 @@ def format_report(r: dict) -> str:
     rows = [("method", r["method"]), ("epsilon / beta", f"{r['epsilon']:g} / {r['beta']:g}"),
             ("verified set", _set_text(r)), ("guarantee holds", r.get("guarantee_holds")),
             *([("rounds converged", "no: the last round still had violations; delta moved to their worst, "
-                                    "which only the re-check tested")] if r.get("converged") is False else []),
+                                    "which only the re-check tested")]
+              if r.get("converged") is False and r.get("verified_set") != "empty" else []),
             ("learned volume", f"{100 * r['learned_volume']:.2f}%"),
             ("recovered volume", f"{100 * r['recovered_volume']:.2f}%")]
     for rd in r.get("rounds", []):

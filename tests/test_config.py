@@ -12,7 +12,7 @@ def test_profiles_override_the_top_level():
     smoke = load_config(PIPELINE, "smoke")
     assert base.mpc.samples == 100 and base.mpc.iterations == 10 and base.mpc.dt == 0.02
     assert smoke.mpc.samples == 16 and smoke.mpc.dt == 0.02  # untouched keys come from the top level
-    assert smoke.system == "drone2d" and smoke.system_params["k_max"] == 12.0
+    assert smoke.system == "drone2d" and smoke.curriculum.refine_every == 0.24
 
 
 def test_set_overrides_and_flags():
@@ -62,3 +62,72 @@ def test_unknown_profile_and_bad_files(tmp_path):
     wrong.write_text("mpc:\n  iterations: ten\n")
     with pytest.raises(ReachError, match=r"wrong.yaml: config key 'mpc.iterations' must be an integer"):
         load_config(wrong)
+
+
+def _leaves(cls, prefix=""):
+    """(dotted key, type) of every key of a config dataclass."""
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(cls, include_extras=True)
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            yield from _leaves(tp, f"{prefix}{f.name}.")
+        else:
+            yield f"{prefix}{f.name}", tp
+
+
+def _wrong_values(tp):
+    """Values of the wrong type, an unknown choice, and values just outside each bound."""
+    import types
+    import typing
+
+    from reachcli.schema import Range
+
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is typing.Annotated:
+        base, *marks = args
+        out = _wrong_values(base)
+        for r in (m for m in marks if isinstance(m, Range)):
+            out += [b - 1 if base is int else b - 1e-3 for b in (r.ge,) if b is not None]
+            out += [r.gt] if r.gt is not None else []
+            out += [b + 1 if base is int else b + 1e-3 for b in (r.le,) if b is not None]
+            out += [r.lt] if r.lt is not None else []
+        return out
+    if origin is typing.Literal:
+        return ["no-such-choice", 3]
+    if origin in (typing.Union, types.UnionType):
+        inner = [a for a in args if a is not type(None)]
+        return _wrong_values(inner[0])[:1] if len(inner) == 1 else [object.__name__]
+    if origin is list:
+        return [5, "x"] + [[w] for w in _wrong_values(args[0])[:1]]
+    if origin is dict:
+        return [5, "x"]
+    return {bool: [3, "yes"], int: ["x", 2.5, True], float: ["x", True], str: [5, [1]]}.get(tp, [])
+
+
+def test_every_key_refuses_a_wrong_value_in_one_line():
+    """A sweep of every key of the config: each wrong type, unknown choice or value out of range is one line
+    naming the key and the file (verify.integrator and train.loss fell back silently before)."""
+    import yaml
+
+    checked = 0
+    for key, tp in _leaves(Config):
+        if key in ("system", "device"):
+            continue
+        for bad in _wrong_values(tp):
+            with pytest.raises(ReachError) as e:
+                load_config(PIPELINE, "smoke", [f"{key}={yaml.safe_dump(bad, default_flow_style=True).strip()}"])
+            msg = str(e.value)
+            assert "\n" not in msg and f"'{key}" in msg and "drone2d.yaml" in msg, (key, bad, msg)
+            checked += 1
+    assert checked > 150
+
+
+@pytest.mark.parametrize("item", ["verify.integrator=rk45", "train.loss=l3", "mpc.integrator=midpoint",
+                                  "ground_truth.dtype=float16", "verify.method=magic"])
+def test_unknown_choices_are_refused(item):
+    key = item.split("=")[0]
+    with pytest.raises(ReachError, match=f"config key '{key}' must be one of"):
+        load_config(PIPELINE, "smoke", [item])

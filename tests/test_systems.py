@@ -84,3 +84,58 @@ def test_registry_and_user_systems():
         system_class("no_such_module_xyz:Foo")
     with pytest.raises(ValueError, match="bad system_params"):
         get_system("drone2d", {"kmax": 3})
+
+
+# ---- conformance of every system: closed-form overrides against f0 + G u, and against sampled controls ------
+def conformance_systems():
+    from toy_systems import Blowup, FarWall
+
+    from systems import REGISTRY
+
+    out = [cls() for cls in REGISTRY.values()]
+    out += [get_system("quadrotor", {"failure": "exact"}), get_system("pubsub", {"n": 5, "target": "max"}),
+            DoubleIntegrator("reach"), Pendulum(), FarWall(), Blowup(), get_system("examples.dubins3d:Dubins3D")]
+    return out
+
+
+@pytest.mark.parametrize("system", conformance_systems(), ids=lambda s: f"{s.name}-{s.mode}-{s.state_dim}")
+def test_every_system_agrees_with_its_control_affine_form(system):
+    """f, G^T p, H, u* and the dissipation bound of every system (closed forms where it gives them) equal what
+    f0(x) and G(x) imply, and H is the best of <p, f(x, u)> over sampled controls of the box."""
+    from systems.base import ControlAffineSystem
+
+    assert isinstance(system, ControlAffineSystem)
+    g = torch.Generator().manual_seed(0)
+    b, n, m = 256, system.state_dim, system.control_dim
+    x = system.sample_states(b, g, dtype=torch.float64)
+    p = torch.randn(b, n, generator=g, dtype=torch.float64)
+    G = system.control_jacobian(x)
+    assert G.shape == (b, n, m)
+    lo, hi = system.control_box(x)
+    u = lo + torch.rand(b, m, generator=g, dtype=torch.float64) * (hi - lo)
+    f0 = system.open_loop_dynamics(x)
+    close = dict(atol=1e-9, rtol=1e-9)
+    torch.testing.assert_close(system.dynamics(x, u), f0 + torch.einsum("bnm,bm->bn", G, u), **close)
+    gains = torch.einsum("bnm,bn->bm", G, p)
+    torch.testing.assert_close(system.control_gains(x, p), gains, **close)
+    best = torch.where(system.sign * gains >= 0, hi, lo)
+    torch.testing.assert_close(system.optimal_control(x, p), best, **close)
+    h = system.hamiltonian(x, p)
+    torch.testing.assert_close(h, (p * f0).sum(-1) + (gains * best).sum(-1), **close)
+    torch.testing.assert_close(h, (p * system.dynamics(x, system.optimal_control(x, p))).sum(-1), **close)
+    umax = torch.maximum(lo.abs(), hi.abs())
+    torch.testing.assert_close(system.max_abs_dynamics(x), f0.abs() + (G.abs() * umax.unsqueeze(1)).sum(-1), **close)
+    # no sampled control beats u* (vertices and interior points of the box)
+    k = 64
+    r = torch.rand(b, k, m, generator=g, dtype=torch.float64)
+    us = torch.where(torch.rand(b, k, m, generator=g, dtype=torch.float64) < 0.5, r.round(), r)  # half on vertices
+    us = lo.unsqueeze(1) + us * (hi - lo).unsqueeze(1)
+    vals = (p.unsqueeze(1) * system.dynamics(x.unsqueeze(1).expand(b, k, n), us)).sum(-1)
+    assert bool((system.sign * (h.unsqueeze(1) - vals) >= -1e-9).all())
+
+
+@pytest.mark.parametrize("system", conformance_systems(), ids=lambda s: f"{s.name}-{s.state_dim}")
+def test_parameters_are_declared_once(system):
+    """params() reads the constructor's arguments back: rebuilding from them gives the same system."""
+    again = type(system)(**system.params())
+    assert again.params() == system.params() and again.describe() == system.describe()

@@ -24,9 +24,6 @@ class DoubleIntegrator(ControlAffineSystem):
         self.horizon = float(horizon)
         super().__init__()
 
-    def params(self) -> dict:
-        return {"mode": self.mode, "horizon": self.horizon}
-
     @property
     def state_bounds(self) -> torch.Tensor:
         return torch.tensor([[-1.0, 2.0], [-2.0, 2.0]], dtype=torch.float64)
