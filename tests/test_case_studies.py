@@ -85,3 +85,40 @@ def test_decomposition_is_refused_for_a_system_without_one(tmp_path):
     with pytest.raises(ReachError, match="drone2d has no decomposition"):
         stages.ground_truth(cfg, tmp_path / "gt.h5")
     assert not (tmp_path / "gt.h5").exists()
+
+
+@pytest.mark.slow
+def test_a_users_own_system_runs_the_whole_chain(tmp_path):
+    """examples/dubins3d.py, outside the package: the installed ``reach`` command (not ``python -m``, which would
+    put the folder on sys.path) finds it from the project root; the chain runs; the grid solves theta
+    periodically; a checkpoint reloads the system where the module is importable, and says why where not."""
+    import os
+    import subprocess
+    import sys
+
+    exe = ROOT / ".venv" / "bin" / "reach"
+    if not exe.exists():
+        pytest.skip("needs the project's .venv")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"REACH_NO_PROGRESS": "1"}
+    yaml = ROOT / "examples" / "dubins3d.yaml"
+    r = subprocess.run([str(exe), "gen-mpc", "--config", str(yaml), "--profile", "smoke", "--out", tmp_path / "mpc.h5"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    cfg = load_config(yaml, "smoke")
+    assert cfg.system == "examples.dubins3d:Dubins3D"
+    p = {name: tmp_path / name for name in ("boot.h5", "pre.pt", "cur.pt", "fin.pt", "gt.h5", "v.json")}
+    stages.bootstrap(cfg, tmp_path / "mpc.h5", p["boot.h5"])
+    stages.pretrain(cfg, p["boot.h5"], p["pre.pt"])
+    stages.curriculum(cfg, p["boot.h5"], p["pre.pt"], p["cur.pt"])
+    stages.finetune(cfg, p["cur.pt"], p["fin.pt"])
+    stages.ground_truth(cfg, p["gt.h5"])
+    report = stages.verify(cfg, p["fin.pt"], p["v.json"], None, p["gt.h5"], log=lambda m: None)
+    assert report["ground_truth"]["true_volume"] > 0.5 and set(report["slices"]) == {"heading-0", "heading-pi/2"}
+    truth = load_value_function(p["gt.h5"])
+    assert truth.attrs["periodic_dims"] == [2] and truth.periodic == [False, False, True]
+    vf = load_value_function(p["fin.pt"])
+    assert vf.system.name == "dubins3d" and vf.system.params() == {"speed": 1.0, "turn_rate": 1.2, "radius": 0.5,
+                                                                   "horizon": 1.0}
+    code = f"import reachcli; reachcli.load_value_function({str(p['fin.pt'])!r})"
+    elsewhere = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert elsewhere.returncode != 0 and "cannot import module 'examples.dubins3d'" in elsewhere.stderr
