@@ -102,3 +102,23 @@ def test_merge_checks_the_shards(tmp_path):
     d = write_labels(tmp_path / "d.h5", make_labels())
     with pytest.raises(ReachError, match="not a shard"):
         merge_labels([a, d])
+
+
+def test_label_sets_say_what_horizon_each_mpc_batch_had(tmp_path):
+    """At the reference's mpc.dt 0.034 for pubsub, T = 1 is not a whole number of steps: the full horizon is
+    ceil(1 / 0.034) = 30 steps, 1.02 s, and the label set says so for every batch."""
+    from reachcli import stages
+    from reachcli.artifacts import read_attrs
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "pipelines" / "pubsub.yaml", "smoke",
+                      ["mpc.dt=0.034", "mpc.num_states=60", "mpc.batch_size=10"])
+    stages.gen_mpc(cfg, tmp_path / "mpc.h5")
+    stages.bootstrap(cfg, tmp_path / "mpc.h5", tmp_path / "boot.h5")
+    lab = read_labels(tmp_path / "mpc.h5")
+    horizons = read_attrs(tmp_path / "mpc.h5")["batch_horizons"]
+    assert len(horizons) == 6 and horizons[0] == pytest.approx(30 * 0.034)
+    for b, h in enumerate(horizons):  # each batch's states start h seconds before T
+        t0 = lab.traj_t0[b * 10:(b + 1) * 10]
+        np.testing.assert_allclose(1.0 - t0, h, atol=1e-6)
+        assert h <= 1.1 * 1.0 + 1e-9 and round(h / 0.034, 6).is_integer()
+    assert read_attrs(tmp_path / "boot.h5")["batch_horizons"] == horizons
