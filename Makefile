@@ -64,8 +64,8 @@ $(CASES): %: $$(call DIR,%)/verify.json $$(call DIR,%)/plots/training.png
 
 FORCE:
 
-$(CFG)/gen-mpc $(CFG)/bootstrap $(CFG)/pretrain $(CFG)/curriculum $(CFG)/finetune $(CFG)/ground-truth \
-$(CFG)/verify $(CFG)/plot: FORCE | $(STAMP)
+$(CFG)/gen-mpc $(CFG)/bootstrap $(CFG)/pretrain $(CFG)/curriculum $(CFG)/refine $(CFG)/finetune \
+$(CFG)/ground-truth $(CFG)/verify $(CFG)/plot: FORCE | $(STAMP)
 	@$(REACH) stamp artifacts/$* $(RUN)
 
 artifacts/%/mpc.h5: $(CFG)/gen-mpc | $(STAMP)

@@ -170,7 +170,7 @@ def refine_cmd(
     case = Case(system, config, profile, set_, seed, device)
     if checkpoint is None:
         raise ReachError("refine: give the learned value function with --checkpoint")
-    path = stages.refine(case.cfg, checkpoint, out or case.folder / "refine.h5", time_)
+    path = stages.refine(case.cfg, checkpoint, case.path("refine", out), time_)
     a = read_attrs(path)
     _done(path, f"{a['num_labels']} labels (refinement {a['refinement']}, window from t = {a['t_switch']:.3f})")
 
@@ -268,9 +268,6 @@ def ablation_cmd(
     case = Case(system, config, profile, set_, seed, device)
     rows = abl.ablation(lambda extra: Case(system, config, profile, [*(set_ or []), *extra], seed, device).cfg,
                         case.folder, variant, log=lambda m: typer.echo(m, err=True))
-    from reachcli.artifacts import write_json
-
-    write_json(case.folder / "ablation" / "table.json", rows)
     typer.echo(abl.format_table(rows, next(iter(case.cfg.verify.slices), "slice")))
 
 

@@ -35,6 +35,7 @@ STAGES = (
     # a curriculum refines its labels (mpc, bootstrap); a finetune rolls out its policy labels (mpc.integrator)
     Stage("curriculum", "curriculum.pt", ("pretrain.pt", "boot.h5"),
           SYSTEM + ("seed", "model", "train", "curriculum", "mpc", "bootstrap")),
+    Stage("refine", "refine.h5", ("curriculum.pt",), SYSTEM + ("seed", "mpc", "bootstrap", "curriculum")),
     Stage("finetune", "finetune.pt", ("curriculum.pt",), SYSTEM + ("seed", "model", "train", "finetune", "mpc",
                                                                    "bootstrap")),
     Stage("ground-truth", "groundtruth.h5", (), SYSTEM + ("ground_truth",)),

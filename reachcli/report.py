@@ -7,7 +7,7 @@ from pathlib import Path
 
 from reachcli.artifacts import read_attrs, read_json
 from reachcli.errors import ReachError
-from reachcli.pipeline import STAGES
+from reachcli.pipeline import STAGES, output
 
 
 def _set_text(r: dict) -> str:
@@ -83,7 +83,7 @@ def summary(folder: str | Path) -> str:
     rows, total = [], 0.0
     for st in STAGES:
         path = folder / st.output
-        if st.name == "plot" or not path.exists():
+        if st.name in ("plot", "refine") or not path.exists():
             continue
         if path.suffix == ".h5":
             a = read_attrs(path)
@@ -104,7 +104,7 @@ def summary(folder: str | Path) -> str:
     lines = [f"{'stage':<14} {'seconds':>9}  detail"]
     lines += [f"{what:<14} {sec:>9.1f}  {extra}" for what, sec, extra in rows]
     lines.append(f"{'total':<14} {total:>9.1f}  ({total / 60:.1f} min)")
-    vj = folder / "verify.json"
+    vj = folder / output("verify")
     if vj.exists():
         from reachcli.stages.evaluate import read_report
 

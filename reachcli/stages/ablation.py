@@ -13,6 +13,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from reachcli.artifacts import write_json
 from reachcli.checkpoint import load_checkpoint, metrics_path
 from reachcli.config import Config
 from reachcli.errors import ArgumentError
@@ -65,7 +66,8 @@ def _train_and_verify(cfg: Config, base: Path, d: Path, log) -> dict:
 
 def ablation(make_config: Callable[[list[str]], Config], base: str | Path, variants: list[str] | None = None,
              log=print) -> list[dict]:
-    """Train and verify each variant under ``base/ablation/<variant>``; a row per variant."""
+    """Train and verify each variant under ``base/ablation/<variant>``; a row per variant, also written to
+    ``base/ablation/table.json``."""
     base = Path(base)
     names = list(variants or VARIANTS)
     for name in names:
@@ -94,6 +96,7 @@ def ablation(make_config: Callable[[list[str]], Config], base: str | Path, varia
                      "fp": report["ground_truth"]["fp_rate"], "slice": first_slice.get("recovered_volume"),
                      "verified_set": report["verified_set"], "delta": report["delta"],
                      "seconds": trained + float(report["seconds"]), "this_run_s": time.perf_counter() - t0})
+    write_json(base / "ablation" / "table.json", rows)
     return rows
 
 

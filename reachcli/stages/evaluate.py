@@ -8,9 +8,11 @@ from pathlib import Path
 from reachcli import rng, slices
 from reachcli import verify as ver
 from reachcli.artifacts import read_json, read_labels, runtime, write_json
+from reachcli.checkpoint import metrics_path
 from reachcli.config import Config
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.load import load_value_function
+from reachcli.pipeline import TRAINING, output
 from reachcli.stages.common import build_system, resolve_device
 from reachcli.valuefn import ValueFunction
 from systems.base import System
@@ -131,7 +133,6 @@ def plot(config: Config, model_path: str | Path, folder: str | Path, xdim: str |
         written.append(plots.plot_slice(system, vf, folder / f"slice_{tag}.png", xdim, ydim, spec, delta, truth, lab,
                                         title=title, t=t, rollouts=rollouts, rollout_dt=vc.dt,
                                         integrator=vc.integrator))
-    model_path = Path(model_path)
-    logs = [model_path.with_name(f"{phase}.metrics.jsonl") for phase in ("pretrain", "curriculum", "finetune")]
+    logs = [metrics_path(Path(model_path).with_name(output(phase))) for phase in TRAINING]
     written.append(plots.plot_training(logs, folder / "training.png"))
     return written
