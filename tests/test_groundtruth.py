@@ -1,9 +1,9 @@
-"""Grid solver: analytic double-integrator values, drone2d points known by hand, interpolation."""
+"""Grid solver: analytic double-integrator values, drone2d closed forms (checked themselves too), interpolation."""
 
 import numpy as np
 import pytest
 import torch
-from toy_systems import DoubleIntegrator
+from toy_systems import DoubleIntegrator, drone2d_exact
 
 from reachcli import groundtruth as gt
 from reachcli.config import GroundTruthConfig, load_config
@@ -33,11 +33,11 @@ DOMAIN = [[-3.5, 4.5], [-3.5, 3.5]]
 @pytest.mark.parametrize("mode", ["avoid", "reach"])
 def test_double_integrator_against_the_analytic_value(mode):
     s = DoubleIntegrator(mode)
-    vf, stats = solve(s, [161, 141], DOMAIN)
+    vf, stats = solve(s, [81, 71], DOMAIN)  # cells of 0.1 x 0.1 (the slow test below refines them)
     for t in (0.0, 0.5):
         emax, emean = errors(s, vf, t)
-        # first order at the value's kinks: a few cells of error at worst, far less on average
-        assert emax < 0.06 and emean < 0.006, (t, emax, emean)
+        # first order at the value's kinks: a fraction of a cell at worst (0.013 seen), far less on average
+        assert emax < 0.03 and emean < 0.002, (t, emax, emean)
     assert stats["steps"] > 10
 
 
@@ -54,23 +54,135 @@ def test_weno5_beats_first_order_and_converges():
     assert errors(s, eno, 0.0)[1] < 0.02
 
 
+# (z, vz, K, t, V) with V from drone2d_exact's closed forms, and the grid's error allowed at the coarse and
+# the fine grid: a cell's worth where V is only transported (K = 0, or K < g and falling: one control is best
+# all along), more where the diffusion of the scheme smooths V: at the ridge of l (z = 1.5, V = l = 1.5) and
+# where the best path ends in a hover (V concave in vz), first order in the cell size there
+POINTS = [
+    (1.5, 0.0, 12.0, 0.0, 1.5, 0.15, 0.07),  # hovering mid-room: V = l = 1.5 (the ridge)
+    (1.5, 0.0, 12.0, 0.6, 1.5, 0.15, 0.07),
+    (2.0, 3.0, 0.0, 0.6, 3.0 - (2.0 + 3.0**2 / 19.6), 0.01, 0.005),  # free fall, the apex binds
+    (0.5, -1.0, 0.0, 0.8, 0.5 - 0.4 - 4.9 * 0.4**2, 0.01, 0.005),  # free fall, the ground at T binds
+    (2.0, -1.0, 6.0, 0.5, 2.0 - 0.7 - 1.9 * 0.7**2, 0.02, 0.005),  # K < g, falling: full thrust up all along
+    (2.2, 2.5, 12.0, 0.0, 3.0 - (2.2 + 2.5**2 / 43.6), 0.01, 0.005),  # rising: brake at K + g, apex binds
+    (2.9, 3.5, 12.0, 0.0, 3.0 - (2.9 + 3.5**2 / 43.6), 0.01, 0.005),  # too fast under the ceiling: unsafe
+    (2.5, -1.0, 12.0, 0.0, 0.5, 0.01, 0.005),  # falling from high up, stops at 2.27: V = l = 0.5
+    (1.0, -3.0, 12.0, 0.6, 1.0 - 1.8 + 1.1 * 0.6**2, 0.01, 0.005),  # cannot stop before T: the ground binds
+    (1.2, -2.0, 12.0, 0.0, 1.2 - 2.0**2 / 4.4, 0.1, 0.03),  # stops at 0.29, then hovers
+    (1.5, 1.0, 12.0, 0.0, 3.0 - (1.5 + 1.0 / 43.6), 0.12, 0.05),  # brakes to 1.52, then hovers (near the ridge)
+]
+FINE_ONLY = [  # paths that leave the coarse grid's domain
+    (2.0, 3.0, 0.0, 0.0, 2.0 + 3.0 * 1.2 - 4.9 * 1.2**2, 0.005),  # free fall to below the ground at T
+    (0.5, -3.0, 6.0, 0.0, 0.5 - 3.0 * 1.2 - 1.9 * 1.2**2, 0.005),  # K < g falling fast: far below the ground
+    (1.0, -3.0, 12.0, 0.0, 1.0 - 3.0 * 1.2 + 1.1 * 1.2**2, 0.01),
+]
+
+
+def exact_costs(z, vz, k, u, dt):
+    """min_h l(z_h) of control sequences ``u [..., H]`` integrated exactly (constant acceleration within a step)."""
+    cost = torch.minimum(z, 3.0 - z)
+    for h in range(u.shape[-1]):
+        acc = k * u[..., h] - 9.8
+        z, vz = z + vz * dt + 0.5 * acc * dt**2, vz + acc * dt
+        cost = torch.minimum(cost, torch.minimum(z, 3.0 - z))
+    return cost
+
+
+def test_drone2d_exact_is_attained_and_never_beaten():
+    """No control sequence beats drone2d_exact (up to the sampling of l in time: (K + g) dt^2 / 8), and a deadbeat
+    feedback (the control that stops the drone in one step, clipped: brake flat out, then hover) attains it."""
+    g = torch.Generator().manual_seed(0)
+    dt = 0.01
+    for tau in (1.2, 0.5):
+        n, h = 400, round(tau / dt)
+        x = Drone2D().sample_states(n, g, dtype=torch.float64)
+        x[:, 2] = torch.tensor([0.0, 4.0, 9.8, 11.0, 12.0], dtype=torch.float64)[torch.randint(0, 5, (n,), generator=g)]
+        z, vz, k = x.unbind(-1)
+        v = drone2d_exact(z, vz, k, tau)
+        keep = torch.isfinite(v)
+        assert 0.6 * n < int(keep.sum()) < n  # the closed forms cover most of the box, not all of it
+        z, vz, k, v = z[keep], vz[keep], k[keep], v[keep]
+        # 300 sequences for every state: i.i.d. uniform, constant, and bang-bang with a random switch
+        rand = 2 * torch.rand(100, 1, h, generator=g, dtype=torch.float64) - 1
+        const = (2 * torch.rand(100, 1, 1, generator=g, dtype=torch.float64) - 1).expand(-1, 1, h)
+        first, second = (torch.randint(0, 2, (2, 100, 1, 1), generator=g) * 2 - 1).double()
+        switch = torch.randint(0, h + 1, (100, 1, 1), generator=g)
+        bang = torch.where(torch.arange(h) < switch, first, second)
+        u = torch.cat([rand, const, bang]).expand(-1, len(z), h)
+        costs = exact_costs(z, vz, k, u, dt)
+        assert float((costs - v).max()) <= 21.8 * dt**2 / 8 + 1e-9
+        # the deadbeat feedback, step by step
+        cost, zz, vv = torch.minimum(z, 3.0 - z), z.clone(), vz.clone()
+        for _ in range(h):
+            uu = ((9.8 - vv / dt) / k.clamp_min(1e-9)).clamp(-1, 1)
+            c = exact_costs(zz, vv, k, uu[:, None], dt)
+            acc = k * uu - 9.8
+            zz, vv = zz + vv * dt + 0.5 * acc * dt**2, vv + acc * dt
+            cost = torch.minimum(cost, c)
+        torch.testing.assert_close(cost, v, atol=21.8 * dt**2 / 2 + 21.8 * dt**2 / 8, rtol=0)
+
+
+def drone2d_grid(grid, domain):
+    # K slices are independent (dK = 0): three of them, K = 0, 6 and 12
+    return solve(Drone2D(), grid, domain, dissipation="local")[0]
+
+
+def grid_errors(vf, points):
+    p = torch.tensor([row[:5] for row in points], dtype=torch.float64)
+    exact = drone2d_exact(p[:, 0], p[:, 1], p[:, 2], 1.2 - p[:, 3])
+    torch.testing.assert_close(exact, p[:, 4], atol=1e-12, rtol=0)  # the closed forms, written out by hand
+    return (vf.value(p[:, 3], p[:, :3]) - exact).abs()
+
+
+def slice_errors(vf, k, t, n=3000):
+    """|grid - exact| on random box states of one K slice where a closed form holds."""
+    g = torch.Generator().manual_seed(int(k * 10 + t * 100))
+    x = Drone2D().sample_states(n, g, dtype=torch.float64)
+    x[:, 2] = k
+    exact = drone2d_exact(x[:, 0], x[:, 1], k, 1.2 - t)
+    keep = torch.isfinite(exact)
+    x, exact = x[keep], exact[keep]
+    return (vf.value(torch.full((len(x),), t, dtype=torch.float64), x) - exact).abs()
+
+
+COARSE = ([51, 33, 3], [[-3.5, 6.5], [-8.0, 8.0], [0.0, 12.0]])  # cells of 0.2 m x 0.5 m/s; z = 1.5, vz = 0 on it
+FINE = ([146, 97, 3], [[-8.0, 6.5], [-16.0, 8.0], [0.0, 12.0]])  # 0.1 m x 0.25 m/s
+
+
+def test_drone2d_closed_forms_on_a_coarse_grid():
+    """The grid solver against the closed forms on a coarse grid: hand-picked points within their tolerance,
+    and on random states of the K = 0, 6 and 12 slices (where a closed form holds) small errors on average."""
+    vf = drone2d_grid(*COARSE)
+    err = grid_errors(vf, POINTS)
+    tol = torch.tensor([row[5] for row in POINTS], dtype=torch.float64)
+    assert bool((err <= tol).all()), [(row[:4], float(e)) for row, e in zip(POINTS, err, strict=True) if e > row[5]]
+    x = Drone2D().sample_states(2000, torch.Generator().manual_seed(1), dtype=torch.float64)
+    assert bool((vf.value(torch.zeros(2000, dtype=torch.float64), x) <= Drone2D().boundary(x) + 1e-9).all())
+    for k in (0.0, 6.0, 12.0):
+        for t in (0.0, 0.6):
+            e = slice_errors(vf, k, t)
+            assert float(e.mean()) < 0.04 and float(e.median()) < 0.005, (k, t, float(e.mean()), float(e.median()))
+
+
 @pytest.mark.slow
 def test_drone2d_points_known_by_hand():
+    """The same on a grid of half the cell size: closer to the closed forms (convergence), also where paths
+    leave the coarse domain; V never exceeds l and equals it at T."""
     s = Drone2D()
-    # K slices are independent (dK = 0): three of them, on the K values asked about
-    vf, _ = solve(s, [146, 97, 3], [[-8.0, 6.5], [-16.0, 8.0], [0.0, 12.0]], dissipation="local")
-    x = torch.tensor([
-        [1.5, 0.0, 12.0],  # hovering mid-room with K = 12: can hold z = 1.5, so V = l = 1.5
-        [1.5, -4.0, 0.0],  # K = 0 < g, falling fast: free fall hits the ground, V = l(z(T)) << 0
-        [0.5, -3.0, 6.0],  # K < g, near the ground, falling: unsafe
-        [2.9, 3.5, 12.0],  # rising fast just below the ceiling: unsafe even with full thrust down
-        [1.5, 1.0, 12.0],  # mid-room, mild speed, full authority: safe
-    ], dtype=torch.float64)
-    v = vf.value(torch.zeros(5, dtype=torch.float64), x)
-    assert v[0] == pytest.approx(1.5, abs=0.15)  # the ridge of V at z = 1.5 is smoothed by a cell or so
-    z_t = 1.5 - 4.0 * 1.2 - 0.5 * 9.8 * 1.2**2  # free fall for the whole horizon
-    assert v[1] == pytest.approx(z_t, abs=0.3)
-    assert v[2] < -0.1 and v[3] < 0 and v[4] > 0.5
+    vf = drone2d_grid(*FINE)
+    err = grid_errors(vf, POINTS)
+    tol = torch.tensor([row[6] for row in POINTS], dtype=torch.float64)
+    assert bool((err <= tol).all()), [(row[:4], float(e)) for row, e in zip(POINTS, err, strict=True) if e > row[6]]
+    # halving the cells brings the grid closer to the closed forms where the coarse grid was off
+    coarse = grid_errors(drone2d_grid(*COARSE), POINTS)
+    off = coarse > 0.01
+    assert int(off.sum()) >= 3 and bool((err[off] < 0.6 * coarse[off]).all())
+    err = grid_errors(vf, FINE_ONLY)
+    assert bool((err <= torch.tensor([row[5] for row in FINE_ONLY], dtype=torch.float64)).all()), err
+    for k in (0.0, 6.0, 12.0):
+        for t in (0.0, 0.6):
+            e = slice_errors(vf, k, t)
+            assert float(e.mean()) < 0.01 and float(e.quantile(0.95)) < 0.04, (k, t, float(e.mean()))
     # V never exceeds l and equals l at t = T
     grid_x = s.sample_states(2000, torch.Generator().manual_seed(1), dtype=torch.float64)
     assert bool((vf.value(torch.zeros(2000, dtype=torch.float64), grid_x) <= s.boundary(grid_x) + 1e-9).all())

@@ -1,11 +1,12 @@
-"""MPC labels (Alg. 1): bounds, monotone improvement, Remark 1 and 3 options, sharding, refinement."""
+"""MPC labels (Alg. 1): costs of the stored controls, never above the exact drone2d value, the Remark 1 and 3
+options (each must change the result, and do what it says), monotone improvement, sharding, refinement."""
 
 import math
 
 import numpy as np
 import pytest
 import torch
-from toy_systems import DoubleIntegrator
+from toy_systems import DoubleIntegrator, drone2d_exact, replay_controls
 
 from reachcli.config import MPCConfig, load_config
 from reachcli.errors import ReachError
@@ -13,31 +14,219 @@ from reachcli.labels import mpc
 from reachcli.rollout import step
 from systems import Drone2D
 
+DT = 0.02
+# RK4 integrates the drone's piecewise-constant accelerations exactly, so a label is l sampled every dt along
+# a true path; between two samples z passes its extreme by at most (K + g) dt^2 / 8 <= 0.0011 (+ float32)
+SAMPLING = 21.8 * DT**2 / 8 + 1e-4
+
 
 def small(**kw) -> MPCConfig:
-    base = dict(num_states=60, batch_size=30, samples=32, iterations=4, dt=0.02)
+    base = dict(num_states=60, batch_size=30, samples=32, iterations=4, dt=DT)
     return MPCConfig(**{**base, **kw})
 
 
-def trajectory_cost(system, res):
-    xs = torch.from_numpy(res["traj_x"])
-    lx = system.boundary(torch.nan_to_num(xs))
-    return torch.where(torch.isnan(xs).any(-1), torch.inf, lx).min(1).values.numpy()
+def horizons(res) -> np.ndarray:
+    """Each label's horizon in steps: its number of stored (non-NaN) controls."""
+    return (~np.isnan(res["traj_u"]).any(-1)).sum(1)
 
 
-def test_labels_never_exceed_l_and_are_trajectory_costs():
+def exact_drone_path(x0: np.ndarray, controls: np.ndarray, dt: float, g: float = 9.8) -> np.ndarray:
+    """(z, vz) of the drone under piecewise-constant controls, integrated in closed form (float64)."""
+    z, vz, k = (x0[:, i].astype(np.float64) for i in range(3))
+    out = [np.stack([z, vz], -1)]
+    for h in range(controls.shape[1]):
+        acc = k * np.clip(controls[:, h, 0].astype(np.float64), -1, 1) - g
+        z, vz = z + vz * dt + 0.5 * acc * dt**2, vz + acc * dt
+        out.append(np.stack([z, vz], -1))
+    return np.stack(out, 1)
+
+
+# ---- labels are the costs of the controls stored with them ------------------------------------
+@pytest.mark.parametrize("opts", [{}, {"integrator": "rk4"}, {"perturbation": "uniform"}, {"update": "weighted"},
+                                  {"horizon_sampling": "per_state"}],
+                         ids=["default", "rk4", "uniform", "weighted", "per_state"])
+def test_labels_are_costs_of_their_controls(opts):
+    """Re-integrate the stored controls from the initial states: the stored states and the labels come back,
+    and each horizon ends at T."""
     s = Drone2D()
-    res = mpc.generate(s, small(), seed=0)
-    l0 = s.boundary(torch.from_numpy(res["x"])).numpy()
-    assert np.all(res["v"] <= l0 + 1e-6)
-    np.testing.assert_allclose(res["v"], trajectory_cost(s, res), atol=1e-6)
-    # initial times are on the dt grid, end at T, and the first batch has the full horizon
-    steps = np.round((s.horizon - res["t"]) / 0.02)
-    np.testing.assert_allclose(res["t"], s.horizon - steps * 0.02, atol=1e-5)
-    assert np.all(steps[:30] == 60) and np.all(steps >= 1) and np.all(steps <= 66)
-    np.testing.assert_array_equal(res["traj_x"][:, 0], res["x"])
+    cfg = small(**opts)
+    res = mpc.generate(s, cfg, seed=0)
+    k = horizons(res)
+    valid = ~np.isnan(res["traj_u"]).any(-1)
+    np.testing.assert_array_equal(valid, np.arange(valid.shape[1])[None] < k[:, None])  # controls, then NaN
+    assert np.all(np.abs(res["traj_u"][valid]) <= 1.0)
+    np.testing.assert_allclose(res["t"], s.horizon - k * DT, atol=1e-5)  # t on the dt grid, ending at T
+    np.testing.assert_array_equal(res["traj_t0"], res["t"])
+    assert np.all((k >= 1) & (k <= 66))
+    np.testing.assert_allclose(res["batch_horizons"], [k[:30].max() * DT, k[30:].max() * DT])
+    xs, cost = replay_controls(s, torch.from_numpy(res["x"]), torch.from_numpy(res["traj_u"]), DT, cfg.integrator)
+    assert res["traj_x"].shape == tuple(xs.shape)
+    np.testing.assert_allclose(res["traj_x"], xs.numpy(), atol=1e-5, rtol=0)  # NaN exactly where the replay's are
+    np.testing.assert_allclose(res["v"], cost.numpy(), atol=1e-5, rtol=0)
+    assert np.all(res["v"] <= s.boundary(torch.from_numpy(res["x"])).numpy() + 1e-6)
+    assert len(np.unique(res["traj_u"][valid])) > 100  # optimised sequences, not the constant nominal
 
 
+def test_drone2d_labels_never_exceed_the_exact_value():
+    """Labels are costs of feasible control sequences: with RK4 no label exceeds the true V (for an avoid problem),
+    up to l's sampling every dt; the stored states are the drone's exact paths."""
+    s = Drone2D()
+    res = mpc.generate(s, small(num_states=200, batch_size=50, integrator="rk4"), seed=0)
+    x = torch.from_numpy(res["x"]).double()
+    v_true = drone2d_exact(x[:, 0], x[:, 1], x[:, 2], s.horizon - torch.from_numpy(res["t"]).double()).numpy()
+    known = np.isfinite(v_true)
+    assert known.sum() > 80  # vz <= 0, K >= g or K = 0: about half of the box
+    assert np.max(res["v"][known] - v_true[known]) <= SAMPLING
+    path = exact_drone_path(res["x"], np.nan_to_num(res["traj_u"]), DT)
+    valid = ~np.isnan(res["traj_x"]).any(-1)
+    np.testing.assert_allclose(res["traj_x"][..., :2][valid], path[valid], atol=2e-4, rtol=0)
+
+
+@pytest.mark.parametrize("integrator", ["rk4", "euler"])
+def test_free_fall_labels_are_the_exact_value(integrator):
+    """K = 0: the control has no effect, so every label is V itself (up to l's sampling) with RK4; Euler's path
+    falls g tau dt / 2 too little, so its labels exceed V: the check above needs the integrator to be honoured.
+    The hover state (1.5, 0, 12) keeps l = 1.5 all along, with either."""
+    s = Drone2D()
+    z, vz = torch.meshgrid(torch.linspace(-0.4, 3.4, 9), torch.linspace(-4.0, 4.0, 9), indexing="ij")
+    x0 = torch.stack([z.reshape(-1), vz.reshape(-1), torch.zeros(81)], -1)
+    x0 = torch.cat([x0, torch.tensor([[1.5, 0.0, 12.0]])])
+    steps = torch.cat([torch.arange(81) % 66 + 1, torch.tensor([60])])
+    res = mpc.solve_batch(s, x0, steps, small(integrator=integrator), torch.Generator().manual_seed(0))
+    tau = steps.double() * DT
+    v_true = drone2d_exact(x0[:, 0], x0[:, 1], x0[:, 2], tau)
+    gap = (res.v.double() - v_true).numpy()
+    assert abs(gap[-1]) < 1e-4  # hovering: V = l = 1.5
+    if integrator == "rk4":
+        assert gap.min() > -1e-4 and gap.max() < SAMPLING
+    else:
+        euler_bias = (9.8 * tau * DT / 2).numpy()
+        assert gap.max() > 0.1 and np.all(gap < euler_bias + SAMPLING)
+
+
+# ---- Remark 1 and 3 options: each changes the result, and does what it says --------------------
+@pytest.mark.parametrize("option", [{"perturbation": "uniform"}, {"update": "weighted"}], ids=["uniform", "weighted"])
+def test_options_change_the_labels(option):
+    """Same seed, same states: the other perturbation or update rule gives other controls and labels."""
+    s = Drone2D()
+    a, b = mpc.generate(s, small(), seed=0), mpc.generate(s, small(**option), seed=0)
+    np.testing.assert_array_equal(a["x"], b["x"])
+    np.testing.assert_array_equal(a["t"], b["t"])
+    changed = (np.nan_to_num(a["traj_u"]) != np.nan_to_num(b["traj_u"])).any((1, 2))
+    assert changed.sum() >= 5
+    assert np.sum(np.abs(a["v"] - b["v"]) > 1e-4) >= 5
+
+
+def test_uniform_perturbations_stay_within_sqrt3_std():
+    """Both kinds have the configured std; uniform noise is flat on mean +- sqrt(3) std, Gaussian noise is not
+    bounded there. Sample 0 is the nominal and every sample is clipped to the control box."""
+    h, b, n = 40, 25, 64
+    nominal = torch.zeros(h, b, 1)
+    nominal[:, :5] = 0.9  # near the box's edge: clipped
+    cfg_u, cfg_g = small(samples=n, perturbation="uniform"), small(samples=n)
+    std, lo, hi = torch.tensor([0.3]), torch.tensor([-1.0]), torch.tensor([1.0])
+    uni = mpc.perturb(nominal.clone(), cfg_u, std, lo, hi, mpc.NoiseSource(torch.Generator().manual_seed(0))).clone()
+    gau = mpc.perturb(nominal.clone(), cfg_g, std, lo, hi, mpc.NoiseSource(torch.Generator().manual_seed(0)))
+    for u in (uni, gau):
+        torch.testing.assert_close(u[:, :, 0], nominal)
+        assert bool((u.abs() <= 1).all())
+    assert bool((uni[:, :5] <= 1.0).all()) and float(uni[:, :5].max()) == 1.0  # clipped, not shifted
+    du, dg = (uni - nominal[:, :, None])[:, 5:, 1:], (gau - nominal[:, :, None])[:, 5:, 1:]
+    bound = math.sqrt(3) * 0.3
+    assert float(du.abs().max()) <= bound + 1e-6 and float(du.abs().max()) > 0.99 * bound
+    assert float(du.std()) == pytest.approx(0.3, rel=0.02) and float(dg.std()) == pytest.approx(0.3, rel=0.02)
+    assert float((du.abs() < bound / 2).float().mean()) == pytest.approx(0.5, abs=0.02)  # flat
+    assert float((dg.abs() > bound).float().mean()) == pytest.approx(0.0833, abs=0.01)  # P(|N(0, 1)| > sqrt(3))
+    assert not torch.allclose(uni, gau)
+
+
+def record_iterations(monkeypatch) -> list:
+    """(nominal [H, B, m], samples [H, B, N, m]) of every MPC iteration, copied (the sample buffer is reused)."""
+    calls = []
+    real = mpc.perturb
+
+    def spy(nominal, cfg, std, lo, hi, noise):
+        u = real(nominal, cfg, std, lo, hi, noise)
+        calls.append((nominal.clone(), u.clone()))
+        return u
+
+    monkeypatch.setattr(mpc, "perturb", spy)
+    return calls
+
+
+def sample_costs(system, x0, steps, u, cfg) -> torch.Tensor:
+    """Costs ``[B, N]`` of sampled sequences ``[H, B, N, m]``, each re-integrated over its state's horizon."""
+    h, b, n, m = u.shape
+    seq = u.permute(1, 2, 0, 3).reshape(b * n, h, m).clone()
+    ks = steps.repeat_interleave(n)
+    seq[torch.arange(h)[None, :] >= ks[:, None]] = math.nan
+    _, cost = replay_controls(system, x0.repeat_interleave(n, 0), seq, cfg.dt, cfg.integrator)
+    return cost.reshape(b, n)
+
+
+@pytest.mark.parametrize("update", ["best", "weighted"])
+def test_the_update_rule_makes_the_next_nominal(update, monkeypatch):
+    """best: the next nominal is a sample of the highest cost; weighted: it is the softmax(cost / temperature)
+    mean of the samples (a convex combination, the same weights at every step, no sample itself). Either way
+    the result is the best sequence seen, and its cost."""
+    s = Drone2D()
+    g = torch.Generator().manual_seed(0)
+    x0 = s.sample_states(20, g)
+    steps = torch.randint(20, 61, (20,), generator=g)
+    cfg = small(samples=16, iterations=4, update=update, noise_std=[0.5])
+    calls = record_iterations(monkeypatch)
+    nominal = mpc.nominal_controls(s, cfg, x0, int(steps.max()))
+    best_u, best_j = mpc.optimize(s, x0, steps, nominal, cfg, cfg.iterations, g)
+    assert len(calls) == cfg.iterations
+    torch.testing.assert_close(calls[0][0], nominal.transpose(0, 1))
+    best_seen = torch.full((20,), -math.inf)
+    for i, ((_, u), (nxt, _)) in enumerate(zip(calls, [*calls[1:], (None, None)], strict=True)):
+        j = sample_costs(s, x0, steps, u, cfg)
+        if update == "best" and i > 0:  # the nominal (sample 0) is the best sequence so far
+            torch.testing.assert_close(j[:, 0], best_seen, atol=1e-5, rtol=0)
+        best_seen = torch.maximum(best_seen, j.max(1).values)
+        if nxt is None:
+            break
+        is_sample = (u == nxt[:, :, None]).all(0).all(-1)  # [B, N]: sample n is the next nominal
+        if update == "best":
+            assert bool(is_sample.any(1).all())
+            top = torch.where(is_sample, j, -math.inf).max(1).values
+            torch.testing.assert_close(top, j.max(1).values, atol=1e-5, rtol=0)
+        else:
+            w = torch.softmax((j - j.max(1, keepdim=True).values) / cfg.temperature, 1)
+            torch.testing.assert_close(nxt, (w[None, :, :, None] * u).sum(2), atol=1e-4, rtol=0)
+            assert bool((nxt >= u.min(2).values - 1e-6).all() & (nxt <= u.max(2).values + 1e-6).all())
+            assert int(is_sample.any(1).sum()) <= 2  # a mean, not one of the samples (unless a weight is ~1)
+    torch.testing.assert_close(best_j, best_seen, atol=1e-5, rtol=0)
+    valid = torch.arange(best_u.shape[1])[None] < steps[:, None]
+    _, cost = replay_controls(s, x0, torch.where(valid[..., None], best_u, math.nan), cfg.dt, cfg.integrator)
+    torch.testing.assert_close(cost, best_j, atol=1e-5, rtol=0)
+
+
+def test_horizon_sampling_per_batch_and_per_state():
+    """per_batch (the reference's): batch 0 has the full horizon T / dt, every later batch one horizon drawn in
+    1..(1 + margin) T / dt; per_state: a horizon per state. Same seed, same states, other horizons."""
+    s = Drone2D()
+    cfg_b, cfg_s = small(), small(horizon_sampling="per_state")
+    per_batch = [mpc.horizon_steps(s, cfg_b, b, 30, torch.Generator().manual_seed(b)) for b in range(20)]
+    assert all(int(h.unique().numel()) == 1 for h in per_batch)
+    assert bool((per_batch[0] == 60).all())
+    drawn = torch.stack([h[0] for h in per_batch[1:]])
+    assert int(drawn.min()) >= 1 and int(drawn.max()) <= 66 and int(drawn.unique().numel()) >= 8
+    per_state = mpc.horizon_steps(s, cfg_s, 0, 300, torch.Generator().manual_seed(0))
+    assert int(per_state.unique().numel()) > 50 and int(per_state.min()) == 1 and int(per_state.max()) == 66
+    half = mpc.horizon_steps(s, cfg_b, 0, 5, torch.Generator().manual_seed(0), horizon=0.6)
+    assert bool((half == 30).all())
+    a, b = mpc.generate(s, cfg_b, seed=0), mpc.generate(s, cfg_s, seed=0)
+    np.testing.assert_array_equal(a["x"], b["x"])
+    ka, kb = horizons(a), horizons(b)
+    assert bool(np.all(ka[:30] == 60)) and len(set(ka[30:])) == 1
+    assert len(set(kb[:30])) > 10 and len(set(kb[30:])) > 10
+    np.testing.assert_allclose(a["batch_horizons"], [1.2, ka[30] * DT])
+    np.testing.assert_allclose(b["batch_horizons"], [kb[:30].max() * DT, kb[30:].max() * DT])
+
+
+# ---- monotone improvement, Remark 1, quality on the double integrator ---------------------------
 def test_value_never_falls_over_iterations():
     s = Drone2D()
     g = torch.Generator().manual_seed(0)
@@ -80,14 +269,7 @@ def test_close_to_the_analytic_value(mode):
     assert ten.mean() < 0.7 * one.mean()
 
 
-def test_options_uniform_and_weighted():
-    s = Drone2D()
-    for cfg in (small(perturbation="uniform"), small(update="weighted"), small(horizon_sampling="per_state")):
-        res = mpc.generate(s, cfg, seed=0)
-        np.testing.assert_allclose(res["v"], trajectory_cost(s, res), atol=1e-6)
-        assert np.all(res["v"] <= s.boundary(torch.from_numpy(res["x"])).numpy() + 1e-6)
-
-
+# ---- sharding, refinement, settings, integrators ----------------------------------------------
 def test_shards_reproduce_the_full_run():
     s = Drone2D()
     cfg = small(num_states=90, batch_size=20)  # 5 batches, the last one short
@@ -119,7 +301,9 @@ def test_a_value_function_guides_the_nominal():
     assert np.mean(v_true - guided["v"]) < 0.9 * np.mean(v_true - plain["v"])
     late = guided["t"] >= 0.5  # the whole nominal is the exact policy: optimal up to Euler's error
     assert late.sum() > 10 and np.abs(v_true - guided["v"])[late].max() < 0.03
-    np.testing.assert_allclose(guided["v"], trajectory_cost(s, guided), atol=1e-6)
+    # the guided labels are still costs of their own stored controls
+    _, cost = replay_controls(s, torch.from_numpy(guided["x"]), torch.from_numpy(guided["traj_u"]), cfg.dt, "euler")
+    np.testing.assert_allclose(guided["v"], cost.numpy(), atol=1e-5, rtol=0)
 
 
 def test_bad_settings_are_named():

@@ -110,3 +110,55 @@ class Blowup(ControlAffineSystem):
 
     def boundary(self, x: torch.Tensor) -> torch.Tensor:
         return torch.ones_like(x[..., 0])
+
+
+# ---- known answers for the drone2d and a re-integration of stored controls (test helpers) ---------------
+def drone2d_exact(z, vz, k, tau=1.2, g: float = 9.8) -> torch.Tensor:
+    """The exact drone2d value V = max_u min_{s <= tau} l(x(s)), tau = T - t, where a closed form holds; NaN elsewhere.
+
+    l = min(z, 3 - z), so V is min(lowest z, 3 - highest z) along the best path, and the best path is known when:
+
+    * K = 0 (free fall, the control has no effect): the concave ballistic path z + vz s - g s^2 / 2; its lowest
+      point is an end of [0, tau], its highest the apex (clipped to [0, tau]).
+    * vz <= 0, any K: full thrust up (acceleration K - g) is pointwise the highest path, so no control has a
+      higher lowest point; it is followed until the velocity is zero (only if K > g, then hover, so the
+      highest point stays z) or to tau. V = min(3 - z, that lowest point).
+    * vz > 0 and K >= g: full thrust down (deceleration K + g) is pointwise the lowest path, so no control has
+      a lower apex z + vz^2 / (2 (K + g)) (reached at vz / (K + g), clipped to tau); after it the drone hovers
+      (K >= g), so the lowest point stays z. V = min(z, 3 - apex). No condition on where the apex is.
+
+    The remaining case (vz > 0, 0 < K < g: braking for the ceiling speeds up the fall) has no simple form.
+    """
+    z, vz, k, tau = torch.broadcast_tensors(*(torch.as_tensor(a, dtype=torch.float64) for a in (z, vz, k, tau)))
+
+    def path(acc, s):
+        return z + vz * s + 0.5 * acc * s**2
+
+    free = k == 0
+    up = k - g
+    s_low = torch.where(up > 0, torch.minimum(-vz / up.clamp_min(1e-12), tau), tau)
+    s_top = torch.minimum(vz.clamp_min(0) / (k + g), tau)
+    s_apex = torch.minimum(vz.clamp_min(0) / g, tau)
+    zmin = torch.where(free, torch.minimum(z, path(-g, tau)), torch.where(vz <= 0, path(up, s_low), z))
+    zmax = torch.where(free, path(-g, s_apex), torch.where(vz <= 0, z, path(-(k + g), s_top)))
+    known = free | (vz <= 0) | (k >= g)
+    return torch.where(known, torch.minimum(zmin, 3.0 - zmax), torch.nan)
+
+
+def replay_controls(system, x0, controls, dt: float, method: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Re-integrate stored controls ``[M, H, m]`` (NaN past each row's horizon) from ``x0 [M, n]`` with the system's
+    dynamics, each control clamped at its state as the MPC does: the states ``[M, H+1, n]`` (NaN past the horizon)
+    and their cost ``min_k l(x_k)`` over each row's own horizon."""
+    from reachcli.rollout import step
+
+    x = torch.as_tensor(x0)
+    u_all = torch.as_tensor(controls).to(x.dtype)
+    valid = ~torch.isnan(u_all).any(-1)
+    xs, cost = [x], system.boundary(x)
+    for h in range(u_all.shape[1]):
+        ok = valid[:, h]
+        x_new = step(system, x, system.clamp_control(x, torch.nan_to_num(u_all[:, h])), dt, method)
+        cost = torch.where(ok, torch.minimum(cost, system.boundary(x_new)), cost)
+        xs.append(torch.where(ok[:, None], x_new, torch.nan))
+        x = torch.where(ok[:, None], x_new, x)
+    return torch.stack(xs, 1), cost

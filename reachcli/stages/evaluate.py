@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -101,7 +102,7 @@ def plot(config: Config, model_path: str | Path, folder: str | Path, xdim: str |
             raise ArgumentError(flag, f"{name!r}: {system.name}'s states are {list(system.state_names)}")
     if xdim == ydim:
         raise ArgumentError("y", f"{ydim!r}: the two axes need two different states")
-    if not (t == t and 0.0 <= t <= float(system.horizon)):
+    if not (math.isfinite(t) and 0.0 <= t <= float(system.horizon)):
         raise ArgumentError("time", f"{t}: the slice's time must be in [0, T = {system.horizon:g}]")
     if rollouts < 0:
         raise ArgumentError("rollouts", f"{rollouts}: must be >= 0")
