@@ -66,6 +66,7 @@ def test_smoke_pipeline(tmp_path):
     assert (tmp_path / "plots" / "slice_z_vz_K12.png").stat().st_size > 10_000
     r = reach("summary", tmp_path)
     assert r.returncode == 0 and "curriculum" in r.stdout and "total" in r.stdout
+    assert "verified set" in r.stdout and "conformal curve" in r.stdout  # the summary shows both
     # same config and seed: the same labels
     again = tmp_path / "again.h5"
     assert reach("gen-mpc", *SMOKE, "--out", again).returncode == 0
@@ -83,6 +84,25 @@ def test_report_says_when_the_rounds_did_not_converge():
     assert "converged" not in format_report({**r, "converged": True})
     line = next(ln for ln in format_report({**r, "converged": False}).splitlines() if "converged" in ln)
     assert "no: the last round still had violations" in line
+
+
+def test_the_report_shows_the_conformal_curve_beside_the_scenario_delta():
+    """One rare failure sets the scenario delta; the curve of round 1 says how safe the rest of the set is."""
+    from reachcli.report import format_report
+
+    curve = [{"set": "whole_box", "delta": None, "in_set": 75683, "violations": 3670, "volume": 1.0, "epsilon": 0.05},
+             {"set": "level", "delta": 0.0, "in_set": 67000, "violations": 40, "volume": 0.885, "epsilon": 1.1e-3},
+             {"set": "level", "delta": 0.13, "in_set": 65800, "violations": 10, "volume": 0.87, "epsilon": 9.8e-4}]
+    r = {"method": "scenario", "epsilon": 1e-3, "beta": 1e-16, "verified_set": "level", "delta": 1.055,
+         "guarantee_holds": True, "learned_volume": 0.894, "recovered_volume": 0.63, "seconds": 1.0,
+         "rounds": [{"round": 1, "delta": None, "samples": 75683, "drawn": 75683, "violations": 3670}],
+         "curve": curve, "curve_source": "round 1: uniform over the box"}
+    text = format_report(r)
+    assert "V > delta = 1.05500" in text and "whole box: 3670 violations / 75,683 rollouts" in text
+    line = next(ln for ln in text.splitlines() if "conformal curve" in ln)
+    assert "eps 9.80e-04 at delta 0.13: 87.00% of the box" in line
+    assert "the whole box (no rollout failed)" in format_report({**r, "verified_set": "whole_box", "delta": None})
+    assert "empty" in format_report({**r, "verified_set": "empty", "delta": None, "curve": curve[:1]})
 
 
 @pytest.mark.slow
