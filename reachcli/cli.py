@@ -251,9 +251,9 @@ def plot_cmd(
 @app.command("summary")
 def summary_cmd(folder: Annotated[Path, typer.Argument(help="A case's artifact folder, e.g. artifacts/drone2d/cpu.")]):
     """The table a pipeline ends with: volumes, delta, MSE, FP rate, true safe volume, time per stage."""
-    from reachcli.report import summary
+    from reachcli import stages
 
-    typer.echo(summary(folder))
+    typer.echo(stages.summary(folder))
 
 
 @app.command("ablation")
