@@ -13,7 +13,6 @@ import contextlib
 import datetime as _dt
 import json
 import math
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,23 +22,9 @@ import numpy as np
 
 from reachcli import __version__
 from reachcli.errors import ReachError
+from reachcli.files import atomic_buffer, write_bytes
 
 JSON_ATTRS = ("state_names", "control_names", "mpc", "config", "parents")
-
-
-# ---- atomic writes ----------------------------------------------------------------------------
-@contextlib.contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it over ``path`` only if the block succeeds."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _strict(obj):
@@ -57,9 +42,7 @@ def _strict(obj):
 
 def write_json(path: str | Path, obj) -> Path:
     """A report as strict JSON (no NaN or Infinity: what JavaScript, jq and dashboards parse), atomically."""
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(_strict(obj), indent=2, allow_nan=False) + "\n")
-    return Path(path)
+    return write_bytes(path, (json.dumps(_strict(obj), indent=2, allow_nan=False) + "\n").encode())
 
 
 def read_json(path: str | Path) -> dict:
@@ -187,8 +170,8 @@ def write_labels(path: str | Path, labels: LabelSet) -> Path:
     if not (labels.t.shape == labels.v.shape == (len(labels),) and labels.x.shape == (len(labels), n)):
         raise ValueError(f"label arrays disagree: t {labels.t.shape}, x {labels.x.shape}, v {labels.v.shape}")
     attrs = {"kind": "labels", "num_labels": len(labels), **labels.attrs}
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
+    with atomic_buffer(path) as buf:
+        with h5py.File(buf, "w") as f:
             f.create_dataset("t", data=labels.t.astype(np.float32))
             f.create_dataset("x", data=labels.x.astype(np.float32))
             f.create_dataset("v", data=labels.v.astype(np.float32))
@@ -300,8 +283,8 @@ def write_groundtruth(path: str | Path, axes: list[np.ndarray], times: np.ndarra
     """Write a grid solution: ``values[s]`` is V at ``times[s]`` on the tensor grid of ``axes``."""
     if values.shape != (len(times), *(len(a) for a in axes)):
         raise ValueError(f"values {values.shape} do not match times {len(times)} and axes")
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
+    with atomic_buffer(path) as buf:
+        with h5py.File(buf, "w") as f:
             for i, a in enumerate(axes):
                 f.create_dataset(f"axis_{i}", data=np.asarray(a, dtype=np.float64))
             f.create_dataset("times", data=np.asarray(times, dtype=np.float64))

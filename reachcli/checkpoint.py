@@ -12,9 +12,10 @@ from pathlib import Path
 
 import torch
 
-from reachcli.artifacts import atomic_path, check_system, runtime
+from reachcli.artifacts import check_system, runtime
 from reachcli.config import Config, ModelConfig
 from reachcli.errors import ReachError
+from reachcli.files import atomic_buffer
 from reachcli.model import ValueNetwork, build_model
 from systems import get_system
 from systems.base import System
@@ -83,8 +84,8 @@ def save_checkpoint(path: str | Path, model: ValueNetwork, opt: torch.optim.Opti
         "seed": config.seed,
         **runtime(),
     }
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+    with atomic_buffer(path) as buf:
+        torch.save(payload, buf)
     return Path(path)
 
 

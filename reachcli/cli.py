@@ -16,7 +16,7 @@ from typing import Annotated
 
 import typer
 
-from reachcli.config import Config, load_config
+from reachcli.config import Config, default_config_path, load_config, profiles_of
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.pipeline import case_folder, output, write_stamps
 
@@ -30,7 +30,8 @@ app = typer.Typer(
 FLAGS = {"shard": "--shard", "from_time": "--from-time", "to_time": "--to-time", "input": "--input",
          "time": "--time", "method": "--method", "x": "--x", "y": "--y", "slice": "--slice", "rollouts": "--rollouts",
          "variants": "--variant", "checkpoint": "--checkpoint", "device": "--device", "seed": "--seed",
-         "system": "--system"}
+         "system": "--system", "verify.epsilon": "--epsilon", "verify.beta": "--beta",
+         "verify.method": "--method"}
 
 SystemOpt = Annotated[str | None, typer.Option("--system", help="System name, or package.module:ClassName.")]
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="Pipeline YAML (default pipelines/<system>.yaml).")]
@@ -47,12 +48,31 @@ GroundTruthOpt = Annotated[Path | None, typer.Option("--ground-truth", help="Gro
 class Case:
     """The config the flags resolve to and the folder its artifacts default to."""
 
-    def __init__(self, system, config, profile, sets, seed, device) -> None:
+    def __init__(self, system, config, profile, sets, seed, device, flags: dict | None = None) -> None:
         if system is None and config is None:
             raise ReachError("give --system NAME or --config FILE (see 'reach systems')")
-        self.cfg: Config = load_config(config, profile, sets or [], system=system, seed=seed, device=device)
+        self.cfg: Config = load_config(config, profile, sets or [], system=system, seed=seed, device=device,
+                                       flags=flags)
         name = config.stem if config is not None else self.cfg.system.replace(":", "_").replace(".", "_")
         self.folder = case_folder(name, profile, seed)
+        self.source = config if config is not None else default_config_path(self.cfg.system)
+        self.profile = profile
+
+    def start(self, stage: str, out: Path | str) -> None:
+        """The first line of a stage's output: what runs, with which profile, where it writes (after the config and
+        the system passed their checks, so that a bad one is the only line)."""
+        from reachcli.stages.common import build_system
+
+        build_system(self.cfg)
+        if self.source is None:
+            where = f"the defaults of {self.cfg.system} (no pipeline file)"
+        elif self.profile is None:
+            offered = ", ".join(profiles_of(self.source)) or "none"
+            where = f"no profile: the top-level settings of {self.source} (its profiles: {offered}; see --profile)"
+        else:
+            where = f"profile {self.profile} of {self.source}"
+        typer.echo(f"reach {stage}: {self.cfg.system}, {where}, seed {self.cfg.seed}, {self.cfg.device} -> {out}",
+                   err=True)
 
     def path(self, stage: str, given: Path | None = None) -> Path:
         """``given``, or the stage's file in the case folder."""
@@ -86,6 +106,7 @@ def gen_mpc_cmd(
         shard = f"{os.environ['SLURM_ARRAY_TASK_ID']}/{os.environ['SLURM_ARRAY_TASK_COUNT']}"
     sh = stages.parse_shard(shard)
     default = case.folder / f"mpc.shard{sh[0]}of{sh[1]}.h5" if sh else case.path("gen-mpc")
+    case.start("gen-mpc", out or default)
     path = stages.gen_mpc(case.cfg, out or default, sh)
     a = read_attrs(path)
     rate = a["num_states"] / max(a["seconds"], 1e-9)
@@ -104,6 +125,7 @@ def bootstrap_cmd(
 
     case = Case(system, config, profile, set_, seed, device)
     src = case.path("gen-mpc", input)
+    case.start("bootstrap", case.path("bootstrap", out))
     path = stages.bootstrap(case.cfg, src, case.path("bootstrap", out))
     a = read_attrs(path)
     _done(path, f"{a['num_labels']} labels bootstrapped from {a['num_states']} trajectories of {src}")
@@ -119,6 +141,7 @@ def ground_truth_cmd(
     from reachcli.artifacts import read_attrs
 
     case = Case(system, config, profile, set_, seed, device)
+    case.start("ground-truth", case.path("ground-truth", out))
     path = stages.ground_truth(case.cfg, case.path("ground-truth", out))
     s = read_attrs(path)["solver"]
     _done(path, f"grid {'x'.join(map(str, s['grid_shape']))}, {s['steps']} steps in {s['seconds']:.1f} s")
@@ -133,6 +156,7 @@ def pretrain_cmd(
     from reachcli import stages
 
     case = Case(system, config, profile, set_, seed, device)
+    case.start("pretrain", case.path("pretrain", out))
     path = stages.pretrain(case.cfg, case.path("bootstrap", input), case.path("pretrain", out))
     _done(path, _ckpt_summary(path))
 
@@ -153,6 +177,7 @@ def curriculum_cmd(
     init = init if init.exists() or checkpoint is not None else None
     if input is None and init is None:
         input = case.path("bootstrap")
+    case.start("curriculum", case.path("curriculum", out))
     path = stages.curriculum(case.cfg, input, init, case.path("curriculum", out), from_time, to_time)
     _done(path, _ckpt_summary(path))
 
@@ -170,6 +195,7 @@ def refine_cmd(
     case = Case(system, config, profile, set_, seed, device)
     if checkpoint is None:
         raise ReachError("refine: give the learned value function with --checkpoint")
+    case.start("refine", case.path("refine", out))
     path = stages.refine(case.cfg, checkpoint, case.path("refine", out), time_)
     a = read_attrs(path)
     _done(path, f"{a['num_labels']} labels (refinement {a['refinement']}, window from t = {a['t_switch']:.3f})")
@@ -184,6 +210,7 @@ def finetune_cmd(
     from reachcli import stages
 
     case = Case(system, config, profile, set_, seed, device)
+    case.start("finetune", case.path("finetune", out))
     path = stages.finetune(case.cfg, case.path("curriculum", checkpoint), case.path("finetune", out))
     _done(path, _ckpt_summary(path))
 
@@ -193,17 +220,25 @@ def verify_cmd(
     system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
     seed: SeedOpt = None, device: DeviceOpt = None, out: OutOpt = None, checkpoint: CheckpointOpt = None,
     method: Annotated[str | None, typer.Option("--method", help="scenario (the paper's) or conformal.")] = None,
+    epsilon: Annotated[float | None, typer.Option("--epsilon", help="Violation rate to certify (verify.epsilon).")]
+    = None,
+    beta: Annotated[float | None, typer.Option("--beta", help="Confidence 1 - beta (verify.beta).")] = None,
     ground_truth: GroundTruthOpt = None,
 ) -> None:
     """Scenario / conformal correction delta, verified safe set, recovered volume (and metrics vs a truth)."""
     from reachcli import stages
     from reachcli.report import format_report
 
-    case = Case(system, config, profile, set_, seed, device)
+    case = Case(system, config, profile, set_, seed, device,
+                {"verify.epsilon": epsilon, "verify.beta": beta, "verify.method": method})
     path = case.path("verify", out)
-    r = stages.verify(case.cfg, case.path("finetune", checkpoint), path, method, ground_truth,
+    case.start("verify", path)
+    r = stages.verify(case.cfg, case.path("finetune", checkpoint), path, None, ground_truth,
                       log=lambda m: typer.echo(m, err=True))
     typer.echo(format_report(r))
+    if r["verified_set"] == "empty" and case.profile == "smoke":
+        typer.echo("  (an empty verified set is expected at smoke size: the smoke profile trains for seconds to test "
+                   "that the chain runs; --profile cpu trains a real one)")
     _done(path, f"verified set {r['verified_set']}, delta {r['delta']}, recovered volume "
                 f"{100 * r['recovered_volume']:.2f}%")
 
@@ -243,6 +278,7 @@ def plot_cmd(
 
     case = Case(system, config, profile, set_, seed, device)
     folder = out if out is not None else case.folder / "plots"
+    case.start("plot", folder)
     for path in stages.plot(case.cfg, case.path("finetune", checkpoint), folder, x, y, _parse_fix(fix), slice_,
                             verify_json, ground_truth, labels, rollouts, time_):
         _done(path, "training curves" if path.name == "training.png" else "value slice")
@@ -266,6 +302,7 @@ def ablation_cmd(
     from reachcli.stages import ablation as abl
 
     case = Case(system, config, profile, set_, seed, device)
+    case.start("ablation", case.folder / "ablation")
     rows = abl.ablation(lambda extra: Case(system, config, profile, [*(set_ or []), *extra], seed, device).cfg,
                         case.folder, variant, log=lambda m: typer.echo(m, err=True))
     typer.echo(abl.format_table(rows, next(iter(case.cfg.verify.slices), "slice")))
@@ -282,6 +319,20 @@ def stamp_cmd(
     changed = write_stamps(case.cfg, folder)
     if changed:
         typer.echo(f"{folder}: config changed for {', '.join(changed)}", err=True)
+
+
+@app.command("config")
+def config_cmd(
+    system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
+    seed: SeedOpt = None, device: DeviceOpt = None,
+) -> None:
+    """Print the effective config (the defaults, the pipeline file, its profile, --set and flags) as YAML."""
+    import yaml
+
+    case = Case(system, config, profile, set_, seed, device)
+    case.start("config", "stdout")
+    typer.echo(f"# digest {case.cfg.digest()}; artifacts in {case.folder}")
+    typer.echo(yaml.safe_dump(case.cfg.to_dict(), sort_keys=False, default_flow_style=None, width=100).rstrip())
 
 
 @app.command("systems")
@@ -313,6 +364,15 @@ def info_cmd(file: Annotated[Path, typer.Argument(help="An artifact: label set, 
     """Print an artifact's attributes and the shapes and sizes of its datasets (a checkpoint's phase and step)."""
     from reachcli.artifacts import describe_file
 
+    if file.suffix == ".json":
+        from reachcli.report import format_report
+        from reachcli.stages import read_report
+
+        r = read_report(file)
+        typer.echo(f"{file}  (verify report of {r.get('system')}, {r.get('model')})")
+        typer.echo(format_report(r))
+        return
+
     if file.suffix == ".pt" or file.name.endswith(".partial"):
         from reachcli.checkpoint import load_checkpoint
 
@@ -338,10 +398,25 @@ def info_cmd(file: Annotated[Path, typer.Argument(help="An artifact: label set, 
         typer.echo(f"  [{name}] {list(shape)} {dtype} {nbytes / 1e6:.2f} MB")
 
 
+def _say_interrupted(signum: int, kept: str | None) -> None:
+    import signal
+
+    name = signal.Signals(signum).name
+    kept = kept or "nothing was written (outputs are written whole or not at all)"
+    typer.echo(f"reach: interrupted by {name}; {kept}", err=True)
+    sys.exit(128 + signum)
+
+
 def main() -> None:
-    """Console entry point: user errors become one line on stderr and exit code 2."""
+    """Console entry point: user errors become one line on stderr and exit code 2; SIGINT and SIGTERM one line
+    and 128 + the signal's number (a training stage checkpoints first)."""
+    from reachcli import signals
+
+    signals.install()
     try:
         app(standalone_mode=False)
+    except signals.Interrupted as e:
+        _say_interrupted(e.signum, e.kept)
     except ArgumentError as e:
         typer.echo(f"reach: error: {FLAGS.get(e.arg, e.arg)} {e.message}", err=True)
         sys.exit(2)
@@ -349,8 +424,7 @@ def main() -> None:
         typer.echo(f"reach: error: {e}", err=True)
         sys.exit(2)
     except KeyboardInterrupt:
-        typer.echo("reach: interrupted; no partial output was left", err=True)
-        sys.exit(130)
+        _say_interrupted(2, None)
     except SystemExit:
         raise
     except Exception as e:  # usage errors of the (vendored) click parser, without importing it
@@ -358,7 +432,14 @@ def main() -> None:
             e.show()
             sys.exit(e.exit_code)
         if type(e).__name__ == "Abort":
-            sys.exit(1)
+            _say_interrupted(2, None)
+        from reachcli.memory import is_out_of_memory
+
+        if is_out_of_memory(e):
+            why = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
+            typer.echo(f"reach: error: out of memory ({why}); lower the config's batch, chunk or sample counts",
+                       err=True)
+            sys.exit(2)
         raise
 
 

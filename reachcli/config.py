@@ -14,6 +14,7 @@ import copy
 import dataclasses
 import hashlib
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -181,6 +182,32 @@ class VerifyConfig:
     chunk: PosInt = 100_000  # states per rollout chunk
     slices: dict[str, dict[str, float | str]] = field(default_factory=dict)  # name -> {state: value or state}
 
+    def check(self, prefix: str) -> None:
+        check_feasible(self, self.method, prefix)
+
+
+def scenario_count(epsilon: float, beta: float) -> int:
+    """N = ceil((2 / eps) (ln(1 / beta) + 1)): 75,683 for eps = 1e-3, beta = 1e-16."""
+    return int(math.ceil((2.0 / epsilon) * (math.log(1.0 / beta) + 1.0)))
+
+
+def check_feasible(vc: VerifyConfig, method: str, prefix: str = "verify.") -> None:
+    """Refuse, before any rollout, an eps and beta the config's sample counts cannot certify."""
+    eps, beta = vc.epsilon, vc.beta
+    if method == "scenario":
+        n = scenario_count(eps, beta)
+        if n > vc.max_candidates:
+            raise ConfigError(f"{prefix}epsilon", f"= {eps:g} with beta = {beta:g} needs {n:,} rollouts per round, "
+                                                  f"more than {prefix}max_candidates = {vc.max_candidates:,} draws "
+                                                  "can give: raise epsilon or max_candidates")
+    else:  # the smallest eps one batch can show: no violation among all its samples, at beta / (levels + 1)
+        b = beta / (vc.conformal_levels + 1)
+        best = -math.expm1(math.log(b) / vc.conformal_samples)
+        if best > eps:
+            raise ConfigError(f"{prefix}epsilon", f"= {eps:g} is below what {vc.conformal_samples:,} conformal samples "
+                                                  f"can show at beta = {beta:g} ({best:.3g} with no violation at all): "
+                                                  "raise epsilon or verify.conformal_samples")
+
 
 @dataclass
 class Config:
@@ -288,6 +315,14 @@ def read_yaml(path: Path) -> dict:
     return data
 
 
+def profiles_of(path: str | Path | None) -> list[str]:
+    """The profile names a pipeline file offers (none without a file)."""
+    if path is None:
+        return []
+    profiles = read_yaml(Path(path)).get("profiles") or {}
+    return sorted(profiles) if isinstance(profiles, dict) else []
+
+
 def load_config(
     path: str | Path | None = None,
     profile: str | None = None,
@@ -296,8 +331,10 @@ def load_config(
     system: str | None = None,
     seed: int | None = None,
     device: str | None = None,
+    flags: dict[str, Any] | None = None,
 ) -> Config:
-    """Resolve a Config from a pipeline file, one of its profiles, ``--set`` items and flags."""
+    """Resolve a Config from a pipeline file, one of its profiles, ``--set`` items and flags (``flags``: dotted
+    config keys given by a stage's own flags, e.g. ``{"verify.epsilon": 1e-4}``)."""
     if path is None and system is not None:
         path = default_config_path(system)
     data: dict = {}
@@ -308,6 +345,9 @@ def load_config(
     if not isinstance(profiles, dict):
         raise ReachError(f"{source}: 'profiles' must be a mapping of profile name to overrides")
     if profile is not None:
+        if path is None:
+            raise ReachError(f"system {system!r} has no pipeline file (pipelines/<name>.yaml), so no profile "
+                             f"{profile!r}: give --config FILE with a 'profiles' mapping (e.g. examples/dubins3d.yaml)")
         if profile not in profiles:
             known = ", ".join(sorted(profiles)) or "none"
             raise ReachError(f"{source}: no profile {profile!r} (profiles: {known})")
@@ -323,10 +363,15 @@ def load_config(
         data["seed"] = seed
     if device is not None:
         data["device"] = device
+    flags = {k: v for k, v in (flags or {}).items() if v is not None}
+    if flags:
+        data = _deep_merge(data, parse_set([f"{k}={v!r}" for k, v in flags.items()]))
     try:
         return build(Config, data)
     except ConfigError as e:
-        given = {"system": system, "seed": seed, "device": device}
+        given = {"system": system, "seed": seed, "device": device, **flags}
         if given.get(e.key) is not None:  # the bad value is an argument, not the file's
-            raise ArgumentError(e.key, f"{given[e.key]!r}: {e.why.split(', got')[0]}") from None
+            value = given[e.key]
+            why = e.why.split(", got")[0].removeprefix(f"= {value:g} " if isinstance(value, float) else "")
+            raise ArgumentError(e.key, f"{value!r}: {why}") from None
         raise ReachError(f"{source}: {e}") from None

@@ -9,11 +9,11 @@ when that digest changes, so ``make`` reruns only the stages whose sections an e
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from reachcli.config import Config
+from reachcli.files import write_bytes
 
 SYSTEM = ("system", "system_params")
 
@@ -74,8 +74,6 @@ def write_stamps(config: Config, folder: str | Path) -> list[str]:
         path = d / st.name
         if path.exists() and path.read_text() == text:
             continue
-        tmp = path.with_name(f".{st.name}.tmp-{os.getpid()}")
-        tmp.write_text(text)
-        os.replace(tmp, path)
+        write_bytes(path, text.encode())
         changed.append(st.name)
     return changed

@@ -16,7 +16,7 @@ import torch  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
 from reachcli import slices  # noqa: E402
-from reachcli.artifacts import atomic_path  # noqa: E402
+from reachcli.files import atomic_buffer  # noqa: E402
 from reachcli.rollout import policy_rollout  # noqa: E402
 from systems.base import System  # noqa: E402
 
@@ -148,7 +148,9 @@ def _positive(recs: list[dict], key: str) -> list[float]:
 
 def _save(fig, out: str | Path) -> Path:
     out = Path(out)
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, dpi=130, format="png")
-    plt.close(fig)
+    try:
+        with atomic_buffer(out) as buf:
+            fig.savefig(buf, dpi=130, format="png")
+    finally:
+        plt.close(fig)
     return out

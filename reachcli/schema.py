@@ -30,8 +30,11 @@ class Range:
         hi = (self.lt is None or v < self.lt) and (self.le is None or v <= self.le)
         if lo and hi:
             return None
-        parts = [f"> {self.gt:g}" if self.gt is not None else "", f">= {self.ge:g}" if self.ge is not None else "",
-                 f"< {self.lt:g}" if self.lt is not None else "", f"<= {self.le:g}" if self.le is not None else ""]
+        def num(b: float) -> str:  # integers exactly (a seed's bound is 2^63 - 1, not 9.22337e+18)
+            return f"{b:,}" if isinstance(b, int) else f"{b:g}"
+
+        bounds = ((">", self.gt), (">=", self.ge), ("<", self.lt), ("<=", self.le))
+        parts = [f"{op} {num(b)}" for op, b in bounds if b is not None]
         return "must be " + " and ".join(p for p in parts if p)
 
 

@@ -9,17 +9,18 @@ checkpoint, so a phase stopped anywhere and resumed gives the same weights.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from reachcli import losses
+from reachcli import files, losses, signals
 from reachcli.artifacts import LabelSet
 from reachcli.checkpoint import TrainState, save_checkpoint
 from reachcli.config import Config
@@ -200,12 +201,21 @@ class MetricsLog:
                     continue
                 if rec.get("phase") != phase or rec.get("step", 0) <= resume_step:
                     kept.append(line)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text("".join(ln + "\n" for ln in kept))
+        files.write_text(path, "".join(ln + "\n" for ln in kept))
 
     def write(self, **rec) -> None:
-        with self.path.open("a") as f:
-            f.write(json.dumps(rec) + "\n")
+        files.append_line(self.path, json.dumps(rec))
+
+
+@contextlib.contextmanager
+def _kept(partial: Path, phase: str, saved: list[int]) -> Iterator[None]:
+    """An interrupt of long work between checkpoints says which checkpoint a rerun resumes from."""
+    try:
+        yield
+    except signals.Interrupted as e:
+        if e.kept is None and partial.exists():
+            e.kept = f"kept {partial} at {phase} step {saved[0]}; the same command resumes from it"
+        raise
 
 
 def run_phase(
@@ -235,7 +245,13 @@ def run_phase(
     start = time.perf_counter()
     first = state.step
     base_seconds = state.seconds
-    with bar(state.phase, end_step) as pb:
+    saved = [first]
+
+    def checkpoint() -> None:
+        save_checkpoint(partial, model, opt, sched, state, gen, config, system, digest)
+        saved[0] = state.step
+
+    with bar(state.phase, end_step) as pb, signals.deferred():
         while state.step < end_step:
             t_lo = window_start(config, state.phase, state.step, big_t)
             res = train_step(model, opt, config, state, labels, t_lo, gen)
@@ -250,12 +266,14 @@ def run_phase(
             if refined:
                 if state.step < end_step:
                     if refine_hook is not None:
-                        labels = refine_hook(t_now, state)
+                        with _kept(partial, state.phase, saved), signals.immediate():
+                            labels = refine_hook(t_now, state)
                 else:
                     state.pending_refine = True
                     state.refinements += 1
             if relabel_hook is not None and state.step % config.finetune.relabel_every == 0 and state.step < end_step:
-                labels = relabel_hook(state)
+                with _kept(partial, state.phase, saved), signals.immediate():
+                    labels = relabel_hook(state)
             done = state.step - first
             state.seconds = base_seconds + time.perf_counter() - start
             rate = done / max(time.perf_counter() - start, 1e-9)
@@ -268,8 +286,12 @@ def run_phase(
                               steps_per_s=rate, refinements=state.refinements, **extra)
                 pb.update(state.step, loss=f"{res.loss:.4g}", pde=f"{res.pde:.3g}", data=f"{res.data:.3g}",
                           lam=f"{res.lam:.3g}", t=f"{t_now:.3f}", steps_s=f"{rate:.1f}")
-            if state.step % tc.checkpoint_every == 0 or refined or state.step == end_step:
-                save_checkpoint(partial, model, opt, sched, state, gen, config, system, digest)
+            sig = signals.take()
+            if state.step % tc.checkpoint_every == 0 or refined or state.step == end_step or sig:
+                checkpoint()
+            if sig:
+                raise signals.Interrupted(sig, f"kept {partial} at {state.phase} step {state.step} of {end_step}; "
+                                               "the same command resumes from it")
     if first >= end_step:  # nothing to do (zero steps): the output is the input's state
         save_checkpoint(partial, model, opt, sched, state, gen, config, system, digest)
     return state, labels

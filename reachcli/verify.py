@@ -21,16 +21,11 @@ import numpy as np
 import torch
 
 from reachcli import slices
-from reachcli.config import VerifyConfig
+from reachcli.config import VerifyConfig, scenario_count
 from reachcli.rollout import rollout_costs
 from systems.base import System
 
 SETS = ("level", "whole_box", "empty")
-
-
-def scenario_count(epsilon: float, beta: float) -> int:
-    """N = ceil((2 / eps) (ln(1 / beta) + 1)): 75,683 for eps = 1e-3, beta = 1e-16."""
-    return int(math.ceil((2.0 / epsilon) * (math.log(1.0 / beta) + 1.0)))
 
 
 # ---- the Beta quantile, through the binomial tail -------------------------------------------------

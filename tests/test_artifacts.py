@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from reachcli.artifacts import LabelSet, atomic_path, check_system, merge_labels, provenance, read_labels, write_labels
+from reachcli.artifacts import LabelSet, check_system, merge_labels, provenance, read_labels, write_labels
 from reachcli.config import load_config
 from reachcli.errors import ReachError
 from systems import Drone2D
@@ -77,16 +77,6 @@ def test_system_mismatch_is_named(tmp_path):
         check_system("x.h5", other.attrs, Drone2D())
     with pytest.raises(ReachError, match="horizon 1.0 differs"):
         check_system("x.h5", make_labels(horizon=1.0).attrs, Drone2D())
-
-
-def test_atomic_write_leaves_nothing_on_failure(tmp_path):
-    target = tmp_path / "out.h5"
-    target.write_text("old")
-    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
-        tmp.write_text("half")
-        raise RuntimeError("killed")
-    assert target.read_text() == "old"
-    assert list(tmp_path.iterdir()) == [target]
 
 
 def test_merge_checks_the_shards(tmp_path):

@@ -2,6 +2,7 @@
 
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -123,9 +124,10 @@ def test_shards_merge_to_the_unsharded_run(tmp_path):
 
 
 def one_line_error(r, *fragments):
+    """Exit 2 and one error line (after the stage's first line, which says what ran), no traceback."""
     assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
-    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not re.match(r"reach [a-z-]+: ", ln)]
+    assert len(lines) == 1 and lines[0].startswith("reach: error: "), r.stderr
     for f in fragments:
         assert f in lines[0], lines[0]
 

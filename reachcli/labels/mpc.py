@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from reachcli import memory
 from reachcli.artifacts import concat_padded
 from reachcli.config import MPCConfig
 from reachcli.errors import ArgumentError, ReachError
@@ -280,6 +281,17 @@ def horizon_steps(system: System, cfg: MPCConfig, batch: int, size: int, g: torc
         return torch.full((size,), full, dtype=torch.long, device=g.device)
     k = int(torch.randint(1, k_max + 1, (1,), generator=g, device=g.device))
     return torch.full((size,), k, dtype=torch.long, device=g.device)
+
+
+def check_memory(system: System, cfg: MPCConfig, device: torch.device, horizon: float | None = None) -> None:
+    """Refuse before allocating when the perturbed controls of one chunk ``[H, B, N, m]`` (float32, the largest
+    buffer) do not fit in the device's free memory."""
+    t_gen = horizon if horizon is not None else (cfg.horizon if cfg.horizon is not None else system.horizon)
+    h = max(1, int(math.ceil(t_gen / cfg.dt - 1e-6)))
+    need = h * min(cfg.batch_size, cfg.chunk_states, cfg.num_states) * cfg.samples * system.control_dim * 4
+    memory.check(need, torch.device(device), f"the MPC ({h} steps x {min(cfg.batch_size, cfg.chunk_states)} states "
+                 f"x {cfg.samples:,} samples x {system.control_dim} controls)",
+                 "lower mpc.samples, mpc.chunk_states or mpc.batch_size")
 
 
 def generate(

@@ -20,6 +20,7 @@ from reachcli.artifacts import (
 )
 from reachcli.config import Config
 from reachcli.errors import ArgumentError, ReachError
+from reachcli.files import prepare
 from reachcli.labels import mpc
 from reachcli.labels.bootstrap import bootstrap_labels
 from reachcli.progress import bar
@@ -45,6 +46,8 @@ def gen_mpc(config: Config, out: str | Path, shard: tuple[int, int] | None = Non
     device = resolve_device(config.device)
     cfg = config.mpc
     std = mpc.noise_std(system, cfg)
+    prepare(out)
+    mpc.check_memory(system, cfg, device)
     batches = mpc.shard_batches(cfg, shard) if shard else range(mpc.num_batches(cfg))
     total = sum(min(cfg.batch_size, cfg.num_states - b * cfg.batch_size) for b in batches)
     done = [0]
@@ -75,12 +78,14 @@ def gen_mpc(config: Config, out: str | Path, shard: tuple[int, int] | None = Non
 
 def merge(files: list[str | Path], out: str | Path) -> Path:
     """The shards i/n of one gen-mpc run joined into the label set the unsharded run makes."""
+    prepare(out)
     return write_labels(out, merge_labels(files))
 
 
 def bootstrap(config: Config, inp: str | Path, out: str | Path) -> Path:
     """Remark 2: labels along each optimal trajectory of a gen-mpc label set."""
     system = build_system(config)
+    prepare(out)
     src = read_labels(inp, system)
     if not src.has_trajectories or src.traj_t0 is None:
         raise ReachError(f"{inp}: the label set carries no trajectories to bootstrap (make it with gen-mpc)")
@@ -117,6 +122,7 @@ def ground_truth(config: Config, out: str | Path) -> Path:
         raise ReachError(f"ground-truth: {system.name} has {system.state_dim} dimensions, the grid solver handles "
                          f"up to 4, and {why}; there is no grid answer for it")
     dtype = getattr(torch, cfg.dtype)
+    prepare(out)
     with bar("ground-truth", float(system.horizon)) as pb:
         def on_step(s: float, steps: int) -> None:
             if steps % 10 == 0:

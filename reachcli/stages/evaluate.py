@@ -6,11 +6,11 @@ import math
 import time
 from pathlib import Path
 
-from reachcli import rng, slices
+from reachcli import files, rng, slices
 from reachcli import verify as ver
 from reachcli.artifacts import read_json, read_labels, runtime, write_json
 from reachcli.checkpoint import metrics_path
-from reachcli.config import Config
+from reachcli.config import Config, check_feasible
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.load import load_value_function
 from reachcli.pipeline import TRAINING, output
@@ -32,6 +32,8 @@ def verify(config: Config, model_path: str | Path, out: str | Path, method: str 
     method = method or vc.method
     if method not in ("scenario", "conformal"):
         raise ArgumentError("method", f"{method!r}: expected scenario or conformal")
+    check_feasible(vc, method)
+    files.prepare(out)
     vf = load_value_function(model_path, device=device)
     _same_system(model_path, vf, system, "a value function")
     truth = load_value_function(ground_truth_path) if ground_truth_path is not None else None
@@ -95,7 +97,6 @@ def plot(config: Config, model_path: str | Path, folder: str | Path, xdim: str |
     from reachcli import plots
 
     system, device = build_system(config), resolve_device(config.device)
-    folder = Path(folder)
     xdim, ydim = xdim or system.state_names[0], ydim or system.state_names[1]
     for flag, name in (("x", xdim), ("y", ydim)):
         if name not in system.state_names:
@@ -126,6 +127,7 @@ def plot(config: Config, model_path: str | Path, folder: str | Path, xdim: str |
     truth = load_value_function(ground_truth_path) if ground_truth_path is not None else None
     lab = read_labels(labels_path, system) if labels_path is not None else None
     vc = config.verify
+    folder = files.prepare(folder, folder=True)
     written = []
     for name, spec in jobs:
         safe = "".join(c if c.isalnum() or c in "-." else "_" for c in name.replace("=", ""))

@@ -6,12 +6,15 @@ for the same config, and hands the steps to the one loop in :mod:`reachcli.train
 
 from __future__ import annotations
 
+import contextlib
+import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import torch
 
 from reachcli import checkpoint as ckpt
-from reachcli import rng, train
+from reachcli import files, rng, train
 from reachcli.artifacts import read_labels, write_labels
 from reachcli.checkpoint import TrainState
 from reachcli.config import Config
@@ -19,6 +22,7 @@ from reachcli.errors import ArgumentError, ReachError
 from reachcli.labels import policy
 from reachcli.model import build_model
 from reachcli.pipeline import stage_digest
+from reachcli.progress import note
 from reachcli.stages.common import build_system, resolve_device
 from reachcli.valuefn import NetworkValueFunction
 
@@ -26,16 +30,32 @@ from reachcli.valuefn import NetworkValueFunction
 def _setup(config: Config, out: str | Path, phase: str, lr: float):
     """System, device, the config's network, Adam, the phase's generator and its interrupted run (or None)."""
     system, device = build_system(config), resolve_device(config.device)
+    files.prepare(out)
+    files.remove_stale(ckpt.partial_path(out))
     torch.manual_seed(config.seed)
     model = build_model(system, config.model, device)
     opt = train.make_optimizer(model, lr)
     gen = rng.generator(device, rng.stream_seed(config.seed, 1))
     resume = ckpt.resumable(out, phase, stage_digest(config, phase))
+    if resume is not None:
+        note(f"{phase}: resuming the interrupted run {ckpt.partial_path(out)} at step {resume['step']}")
     return system, device, Path(out), model, opt, gen, resume
 
 
 def _labels(path, system, device) -> train.Labels:
     return train.Labels(read_labels(path, system), device)
+
+
+@contextlib.contextmanager
+def _metrics(out: Path, phase: str, step: int) -> Iterator[train.MetricsLog]:
+    """The phase's metrics log; a run that fails before it kept any checkpoint leaves no log behind either."""
+    log = train.MetricsLog(ckpt.metrics_path(out), phase, step)
+    try:
+        yield log
+    except BaseException:
+        if not ckpt.partial_path(out).exists() and not out.exists():
+            log.path.unlink(missing_ok=True)
+        raise
 
 
 def _finish(out: Path) -> Path:
@@ -51,9 +71,9 @@ def pretrain(config: Config, inp: str | Path, out: str | Path) -> Path:
     if ck is not None:
         ckpt.restore(ck, model, opt, None, gen)
         state = ckpt.train_state(ck)
-    log = train.MetricsLog(ckpt.metrics_path(out), "pretrain", state.step)
-    train.run_phase(config, system, model, opt, None, state, gen, labels, config.pretrain.steps,
-                    ckpt.partial_path(out), log)
+    with _metrics(out, "pretrain", state.step) as log:
+        train.run_phase(config, system, model, opt, None, state, gen, labels, config.pretrain.steps,
+                        ckpt.partial_path(out), log)
     return _finish(out)
 
 
@@ -86,6 +106,9 @@ def curriculum(config: Config, inp: str | Path | None, init: str | Path | None, 
             raise ReachError(f"{init}: a {ick['phase']} checkpoint cannot start a curriculum")
         for g in opt.param_groups:
             g["lr"] = config.train.lr
+    for arg, value in (("from_time", from_time), ("to_time", to_time)):
+        if value is not None and not (math.isfinite(value) and 0.0 <= value <= big_t):
+            raise ArgumentError(arg, f"{value}: a window start must be in [0, T = {big_t:g}]")
     if from_time is not None:
         now = train.window_start(config, "curriculum", state.step, big_t)
         if abs(now - from_time) > big_t / cc.steps + 1e-9:
@@ -112,9 +135,9 @@ def curriculum(config: Config, inp: str | Path | None, init: str | Path | None, 
         st.labels_path = str(path)
         return _labels(path, system, device)
 
-    log = train.MetricsLog(ckpt.metrics_path(out), "curriculum", state.step)
-    train.run_phase(config, system, model, opt, None, state, gen, labels, end, ckpt.partial_path(out), log,
-                    refine_hook=refine_hook)
+    with _metrics(out, "curriculum", state.step) as log:
+        train.run_phase(config, system, model, opt, None, state, gen, labels, end, ckpt.partial_path(out), log,
+                        refine_hook=refine_hook)
     return _finish(out)
 
 
@@ -123,10 +146,11 @@ def refine(config: Config, init: str | Path, out: str | Path, time_: float | Non
     from reachcli.load import load_value_function
 
     system, device = build_system(config), resolve_device(config.device)
+    files.prepare(out)
     ck = ckpt.load_checkpoint(init)
     ckpt.check_fits(init, ck, system, config.model)
     big_t = float(system.horizon)
-    if time_ is not None and not 0.0 <= time_ <= big_t:
+    if time_ is not None and not (math.isfinite(time_) and 0.0 <= time_ <= big_t):
         raise ArgumentError("time", f"{time_}: the window start must be in [0, T = {big_t:g}]")
     t_now = time_ if time_ is not None else train.window_start(config, ck["phase"], int(ck["step"]), big_t)
     index = int(ck.get("refinements", 0)) + (0 if ck.get("pending_refine") else 1)
@@ -172,7 +196,7 @@ def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
         return train.MixedLabels(labels, _labels(pool, system, device), fc.failure_fraction)
 
     labels = relabel(state)
-    log = train.MetricsLog(ckpt.metrics_path(out), "finetune", state.step)
-    train.run_phase(config, system, model, opt, sched, state, gen, labels, fc.steps, ckpt.partial_path(out), log,
-                    relabel_hook=relabel)
+    with _metrics(out, "finetune", state.step) as log:
+        train.run_phase(config, system, model, opt, sched, state, gen, labels, fc.steps, ckpt.partial_path(out), log,
+                        relabel_hook=relabel)
     return _finish(out)
