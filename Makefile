@@ -58,6 +58,7 @@ PLOT_drone2d = --labels artifacts/$*/boot.h5 --x z --y vz --fix K=12
 PLOT_quadrotor = --x px --y py --slice all --rollouts 16
 PLOT_pubsub = --x x0 --y x1 --slice all
 PLOT_dubins3d = --x x --y y --slice all --rollouts 12
+PLOT_f1tenth = --x x --y y --slice all --rollouts 12
 
 $(CASES): %: $$(call DIR,%)/verify.json $$(call DIR,%)/plots/training.png
 	@$(REACH) summary $(call DIR,$@)
@@ -65,7 +66,7 @@ $(CASES): %: $$(call DIR,%)/verify.json $$(call DIR,%)/plots/training.png
 FORCE:
 
 $(CFG)/gen-mpc $(CFG)/bootstrap $(CFG)/pretrain $(CFG)/curriculum $(CFG)/refine $(CFG)/finetune \
-$(CFG)/ground-truth $(CFG)/verify $(CFG)/plot: FORCE | $(STAMP)
+$(CFG)/ground-truth $(CFG)/verify $(CFG)/plot $(CFG)/filter: FORCE | $(STAMP)
 	@$(REACH) stamp artifacts/$* $(RUN)
 
 artifacts/%/mpc.h5: $(CFG)/gen-mpc | $(STAMP)
@@ -96,9 +97,13 @@ artifacts/%/plots/training.png: artifacts/%/verify.json $(CFG)/plot | $(STAMP)
 drone2d-ablation: $(D2)/boot.h5 $(D2)/groundtruth.h5
 	$(REACH) ablation --config pipelines/drone2d.yaml --profile $(PROFILE) $(if $(SEED),--seed $(SEED))
 
-# ---- case studies of later issues ----------------------------------------------------------
-f1tenth:
-	@echo "make $@: this case study is not built yet (see the open issues)"; exit 2
+# ---- F1TENTH: the pipeline, then the learned value as a safety filter ----------------------------
+F1 = $(call DIR,f1tenth)
+f1tenth: $(F1)/verify.json $(F1)/plots/training.png $(F1)/filter.json
+	@$(REACH) summary $(F1)
+
+artifacts/%/filter.json: artifacts/%/finetune.pt artifacts/%/verify.json $(CFG)/filter | $(STAMP)
+	$(REACH) filter $(RUN) --checkpoint $< --verify artifacts/$*/verify.json --out $@
 
 clean-artifacts:
 	rm -rf artifacts/*/$(PROFILE)

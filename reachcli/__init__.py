@@ -11,4 +11,13 @@ def load_value_function(path, device="cpu"):
     return _load(path, device=device)
 
 
-__all__ = ["__version__", "load_value_function"]
+def __getattr__(name: str):
+    """``reachcli.SafetyFilter`` without importing torch for ``import reachcli`` (the CLI starts fast)."""
+    if name == "SafetyFilter":
+        from reachcli.safety_filter import SafetyFilter
+
+        return SafetyFilter
+    raise AttributeError(f"module 'reachcli' has no attribute {name!r}")
+
+
+__all__ = ["SafetyFilter", "__version__", "load_value_function"]

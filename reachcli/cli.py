@@ -31,7 +31,8 @@ FLAGS = {"shard": "--shard", "from_time": "--from-time", "to_time": "--to-time",
          "time": "--time", "method": "--method", "x": "--x", "y": "--y", "slice": "--slice", "rollouts": "--rollouts",
          "variants": "--variant", "checkpoint": "--checkpoint", "device": "--device", "seed": "--seed",
          "system": "--system", "verify.epsilon": "--epsilon", "verify.beta": "--beta",
-         "verify.method": "--method"}
+         "verify.method": "--method", "filter.episodes": "--episodes", "filter.filters": "--filters",
+         "filters": "--filters", "episodes": "--episodes"}
 
 SystemOpt = Annotated[str | None, typer.Option("--system", help="System name, or package.module:ClassName.")]
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="Pipeline YAML (default pipelines/<system>.yaml).")]
@@ -243,6 +244,32 @@ def verify_cmd(
                 f"{100 * r['recovered_volume']:.2f}%")
 
 
+@app.command("filter")
+def filter_cmd(
+    system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
+    seed: SeedOpt = None, device: DeviceOpt = None, out: OutOpt = None, checkpoint: CheckpointOpt = None,
+    verify_json: Annotated[Path | None, typer.Option("--verify", help="verify.json: start inside its set.")] = None,
+    episodes: Annotated[int | None, typer.Option("--episodes", help="Episodes per filter (filter.episodes).")] = None,
+    filters: Annotated[str | None, typer.Option("--filters", help="Comma-separated: none,switch,blend,mpc.")] = None,
+) -> None:
+    """The learned value as a safety filter: a racing nominal controller, unfiltered and filtered, over episodes."""
+    from reachcli.stages import filter as flt
+
+    chosen = filters.split(",") if filters is not None else None
+    case = Case(system, config, profile, set_, seed, device, {"filter.episodes": episodes, "filter.filters": chosen})
+    path = case.path("filter", out)
+    model = case.path("finetune", checkpoint)
+    if verify_json is None and checkpoint is None and case.path("verify").exists():
+        verify_json = case.path("verify")
+    case.start("filter", path)
+    fc = case.cfg.filter
+    r = flt.run_filter(case.cfg, model, path, fc.episodes, fc.filters, fc.horizon, fc.dt,
+                       log=lambda m: typer.echo(m, err=True), verify_json=verify_json, gamma=fc.gamma,
+                       threshold=fc.threshold, latency_samples=fc.latency_samples)
+    typer.echo(flt.format_table(r))
+    _done(path, f"{len(r['filters'])} filters x {r['episodes']} episodes of {r['horizon_s']:g} s")
+
+
 def _parse_fix(items: list[str] | None) -> dict:
     fixed: dict = {}
     for item in items or []:
@@ -357,6 +384,19 @@ def merge_cmd(
 
     path = stages.merge(files, out)
     _done(path, f"{read_attrs(path)['num_labels']} labels from {len(files)} shards")
+
+
+@app.command("export")
+def export_cmd(
+    checkpoint: Annotated[Path, typer.Argument(help="A trained checkpoint (finetune.pt).")],
+    out: Annotated[Path, typer.Option("--out", help="The program (.pt2), loadable with torch alone.")],
+) -> None:
+    """The learned value as a self-contained program: ``V, dVdx = program(t, x)`` (torch.export, CPU, float32)."""
+    from reachcli.export import export_program
+
+    path = export_program(checkpoint, out)
+    _done(path, f"program(t [B], x [B, n]) -> (V [B], grad V [B, n]), {path.stat().st_size / 1e6:.2f} MB; "
+                "load it with torch.export.load(path).module()")
 
 
 @app.command("info")

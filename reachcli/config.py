@@ -210,6 +210,21 @@ def check_feasible(vc: VerifyConfig, method: str, prefix: str = "verify.") -> No
 
 
 @dataclass
+class FilterConfig:
+    """The safety-filter evaluation (paper Sec. IV-D): episodes of a nominal controller, filtered and not."""
+
+    episodes: PosInt = 30  # the paper's 30 trajectories
+    horizon: PosFloat = 25.0  # seconds per episode (the paper's 25 s)
+    dt: PosFloat = 0.01  # control and integration step
+    integrator: Integrator = "rk4"
+    filters: list[Literal["none", "switch", "blend", "mpc"]] = field(
+        default_factory=lambda: ["none", "switch", "blend", "mpc"])
+    gamma: PosFloat = 1.0  # the blending filter's grad V . f >= -gamma V (the paper's gamma = 1)
+    threshold: float = 0.0  # switch / mpc: the safe control where the value is below this
+    latency_samples: PosInt = 100  # single states timed per filter (median and 99th percentile)
+
+
+@dataclass
 class Config:
     """A whole pipeline: the system and every stage's parameters."""
 
@@ -226,6 +241,7 @@ class Config:
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
     finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -41,6 +41,7 @@ STAGES = (
     Stage("ground-truth", "groundtruth.h5", (), SYSTEM + ("ground_truth",)),
     Stage("verify", "verify.json", ("finetune.pt", "groundtruth.h5"), SYSTEM + ("seed", "verify")),
     Stage("plot", "plots/training.png", ("verify.json", "finetune.pt"), SYSTEM + ("verify",)),
+    Stage("filter", "filter.json", ("finetune.pt", "verify.json"), SYSTEM + ("seed", "filter", "mpc")),
 )
 BY_NAME = {s.name: s for s in STAGES}
 TRAINING = ("pretrain", "curriculum", "finetune")

@@ -84,6 +84,14 @@ def plot_slice(system: System, vf, out: str | Path, xdim: str, ydim: str, spec: 
                 ax.plot(path[0, k, i], path[0, k, j], "o", color="k", ms=3)
             handles.append(Line2D([], [], color="seagreen", lw=1,
                                   label=f"safe-policy rollouts ({int((~bad).sum())} ok, {int(bad.sum())} violate)"))
+    background = system.background_2d(xdim, ydim)
+    if background is not None:  # a map (the F1TENTH track): drawn under the slice, its walls (l = 0) in brown
+        img, extent = background
+        ax.imshow(img, origin="lower", extent=extent, cmap="gray", alpha=0.35, zorder=0.5)
+        lx = system.boundary(states).detach().cpu().numpy().reshape(len(ys), len(xs))
+        if np.nanmin(lx) < 0 < np.nanmax(lx):
+            ax.contour(xs, ys, lx, levels=[0.0], colors="saddlebrown", linewidths=1.2)
+        handles.append(Line2D([], [], color="saddlebrown", lw=1.2, label="track walls (l = 0)"))
     circles = system.obstacles_2d(xdim, ydim)
     for cx, cy, r in circles:
         ax.add_patch(plt.Circle((cx, cy), r, facecolor="0.35", edgecolor="k", alpha=0.8, zorder=3))

@@ -34,6 +34,10 @@ class ValueFunction:
             (g,) = torch.autograd.grad(self.value(t, xg).sum(), xg)
         return g.to(x.dtype)
 
+    def value_and_gradient(self, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """V ``[B]`` and grad_x V ``[B, n]`` together (a network gives both from one pass)."""
+        return self.value(t, x), self.gradient(t, x)
+
     def safe_control(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Eq. 6: the control that optimises <grad V, f(x, u)> (max for avoid, min for reach)."""
         x = torch.as_tensor(x, device=self.device)
@@ -138,3 +142,8 @@ class NetworkValueFunction(ValueFunction):
 
     def gradient(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         return self._chunks(lambda a, b: self.model.value_and_grads(a, b, create_graph=False)[2].detach(), t, x)
+
+    def value_and_gradient(self, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        t, x = self._check(t, x, self.system.state_dim)
+        v, _, g = self.model.value_and_grads(t.to(torch.float32), x.to(torch.float32), create_graph=False)
+        return v.detach(), g.detach()

@@ -188,6 +188,18 @@ class System:
         """Circles (centre x, centre y, radius) to draw on a plot over these two states."""
         return []
 
+    def background_2d(self, xdim: str, ydim: str):
+        """``(image [H, W], extent (left, right, bottom, top))`` to draw under a plot over these two states (a map)."""
+        return None
+
+    def filter_start_states(self, n: int, generator: torch.Generator | None, device=None) -> torch.Tensor:
+        """Candidate start states of the safety-filter episodes (uniform in the box of interest by default)."""
+        return self.sample_states(n, generator, device=device, verify=True)
+
+    def nominal_controller(self):
+        """A controller ``(t, x) -> u`` for the safety-filter evaluation (one that needs filtering), or None."""
+        return None
+
     def unit(self, state: str) -> str:
         """The unit of a state for plot axes ('' when unitless or unknown)."""
         return self.units.get(state, "")

@@ -8,7 +8,9 @@ from reachcli.stages.ablation import ablation
 from reachcli.stages.common import build_system, resolve_device
 from reachcli.stages.data import bootstrap, gen_mpc, ground_truth, merge, parse_shard
 from reachcli.stages.evaluate import plot, read_report, verify
+from reachcli.stages.filter import run_filter
 from reachcli.stages.training import curriculum, finetune, pretrain, refine
 
 __all__ = ["ablation", "bootstrap", "build_system", "curriculum", "finetune", "gen_mpc", "ground_truth", "merge",
-           "parse_shard", "plot", "pretrain", "read_report", "refine", "resolve_device", "summary", "verify"]
+           "parse_shard", "plot", "pretrain", "read_report", "refine", "resolve_device", "run_filter", "summary",
+           "verify"]

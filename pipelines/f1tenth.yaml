@@ -1,0 +1,68 @@
+# 7-D F1TENTH race car (paper Sec. IV-D, spec 5.3): the single-track model on a track, avoid its walls, T = 1 s.
+# The default track is the project's own (systems/tracks/circuit.yaml); the f1tenth_gym example map loads with
+#   --set system_params.map=PATH/example_map.yaml --set system_params.start=[0.0,0.0]
+# What differs from the defaults; top level: the reference run (spec 5.3: about 5 h on an RTX 4090).
+system: f1tenth
+
+mpc:
+  num_states: 300000      # 30 batches of 10,000 (the reference's num_MPC_batches x MPC_batch_size)
+  batch_size: 10000
+  iterations: 20          # R
+model:
+  width: 512
+  output_scale: 75.0      # value_var / 0.02 with the reference's value_var 1.5
+train:
+  pde_points: 65000       # the paper's table (the reference code: numpoints 30,000)
+  checkpoint_every: 1000
+  log_every: 100
+pretrain:
+  steps: 20000
+curriculum:
+  steps: 200000
+finetune:
+  steps: 10000
+filter:
+  threshold: 0.1          # the level the filters keep V above: 0 grazes the walls in discrete time
+verify:
+  slices:
+    # the paper's Fig. 5 state (spec 5.3: (., ., 0, 8, 0, 0, 0)), heading as the slice parameter
+    v8-east: {delta: 0.0, v: 8.0, psi: 0.0, psidot: 0.0, beta: 0.0}
+    v8-north: {delta: 0.0, v: 8.0, psi: 1.5707963, psidot: 0.0, beta: 0.0}
+
+profiles:
+  paper: {}
+  cpu:                    # a 2-core CPU, the filter evaluation included; benchmarks/LOG.md has the tuning
+    mpc:
+      num_states: 5000
+      batch_size: 1000
+      iterations: 10
+    model:
+      width: 128
+    train:
+      pde_points: 8000
+      data_points: 2000
+      lr: 5.0e-5
+      checkpoint_every: 500
+      log_every: 50
+    pretrain:
+      steps: 2000
+    curriculum:
+      steps: 10000
+    finetune:
+      steps: 1500
+      lr: 1.0e-5
+      num_states: 5000
+      batch_size: 1000
+      dt: 0.01
+    verify:
+      dt: 0.01
+      integrator: rk4
+  smoke:                  # seconds: for tests
+    mpc: {num_states: 40, batch_size: 20, samples: 16, iterations: 3}
+    model: {width: 32, hidden_layers: 2}
+    train: {pde_points: 256, data_points: 64, checkpoint_every: 10, log_every: 5}
+    pretrain: {steps: 10}
+    curriculum: {steps: 20}
+    finetune: {steps: 10, num_states: 40, batch_size: 20, dt: 0.02}
+    verify: {epsilon: 0.05, beta: 1.0e-3, dt: 0.02, rounds: 2, volume_samples: 20000, candidate_batch: 5000,
+             max_candidates: 200000, conformal_samples: 2000, conformal_levels: 20}

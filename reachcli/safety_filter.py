@@ -1,0 +1,190 @@
+"""Safety filters (paper Sec. IV-D): a nominal controller's control, corrected where a value function says so.
+
+Three filters share one call, ``control(t, x, u_nominal) -> u`` on batches ``[B]``, ``[B, n]``, ``[B, m]``,
+and record which rows they changed in ``last_intervened`` (bool ``[B]``); every output lies in the state's
+control box (:meth:`System.control_box`). The value function is queried at the box-clipped state (as the
+verified closed loop does, :func:`reachcli.rollout.policy_step`), the dynamics at the true one.
+
+* ``none``: the nominal control (clamped to the box).
+* ``switch`` (least restrictive): the learned safe control where ``V(x, t) < threshold``, else the nominal.
+* ``blend`` (Borquez et al. 2024, CBF-QP style): the box control closest to the nominal that keeps
+  ``grad V . f(x, u) >= -gamma (V - threshold)``; dV/dt is left out on purpose (a horizon-T value used over
+  long episodes). Where no box control meets it, the box control that maximises ``grad V . f``.
+* :class:`MPCFilter` (``mpc``): ``switch`` with V replaced by the online sampling MPC's estimate (Alg. 1).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from reachcli.config import MPCConfig
+from reachcli.labels import mpc
+from reachcli.rollout import clip_to_box
+from systems.base import ControlAffineSystem, System
+
+KINDS = ("none", "switch", "blend")
+
+
+def value_and_gradient(vf, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """V ``[B]`` and grad_x V ``[B, n]``; a network gives both from one pass (its written-out input gradient)."""
+    if hasattr(vf, "value_and_gradient"):
+        return vf.value_and_gradient(t, x)
+    return vf.value(t, x), vf.gradient(t, x)
+
+
+def half_space(system: System, x: torch.Tensor, p: torch.Tensor, level: torch.Tensor,
+               u_ref: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(a [B, m], b [B])`` with ``p . f(x, u) >= level  <=>  a . u >= b``.
+
+    Exact for a control-affine system (a = G^T p, b = level - p . f0); any other system is linearised in u
+    at ``u_ref`` (then the half-space is exact at ``u_ref`` itself, so the nominal's check is).
+    """
+    if isinstance(system, ControlAffineSystem):
+        return system.control_gains(x, p), level - (p * system.open_loop_dynamics(x)).sum(-1)
+    with torch.enable_grad():
+        u = u_ref.detach().requires_grad_(True)
+        h = (p * system.dynamics(x, u)).sum(-1)
+        (a,) = torch.autograd.grad(h.sum(), u)
+    return a, level - h.detach() + (a * u_ref).sum(-1)
+
+
+def project(u_nom: torch.Tensor, a: torch.Tensor, b: torch.Tensor, lo: torch.Tensor,
+            hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(u, feasible)``: argmin ||u - u_nom||^2 over the box [lo, hi] with a . u >= b, batched, exact.
+
+    The minimiser is ``u(lam) = clip(u_nom + lam a, lo, hi)`` for the smallest lam >= 0 with a . u(lam) >= b;
+    a . u(lam) is nondecreasing and piecewise linear in lam with breakpoints where a coordinate meets its
+    bound, so lam is found on the sorted breakpoints and interpolated on its segment. Where no box control
+    meets the half-space (``feasible`` False), u is the box maximiser of a . u closest to u_nom (coordinates
+    with a_j = 0 keep the clipped nominal).
+    """
+    zero = a == 0
+    step = torch.where(zero, torch.ones_like(a), a)
+    bp = torch.cat([(lo - u_nom) / step, (hi - u_nom) / step], -1)
+    bp = torch.where(torch.cat([zero, zero], -1), torch.zeros_like(bp), bp).clamp_min(0)
+    lam = torch.cat([torch.zeros_like(bp[:, :1]), bp], -1).sort(-1).values  # [B, 2m + 1]
+    u_at = torch.clamp(u_nom.unsqueeze(1) + lam.unsqueeze(-1) * a.unsqueeze(1), lo.unsqueeze(1), hi.unsqueeze(1))
+    g = (a.unsqueeze(1) * u_at).sum(-1)  # a . u(lam) at each breakpoint, nondecreasing
+    ok = g >= b.unsqueeze(1)
+    feasible = ok[:, -1]
+    k = ok.to(torch.int8).argmax(-1, keepdim=True).clamp_min(1)  # the first breakpoint that meets it
+    lam0, lam1 = lam.gather(1, k - 1).squeeze(1), lam.gather(1, k).squeeze(1)
+    g0, g1 = g.gather(1, k - 1).squeeze(1), g.gather(1, k).squeeze(1)
+    frac = torch.where(g1 > g0, (b - g0) / torch.where(g1 > g0, g1 - g0, torch.ones_like(g1)), torch.ones_like(g1))
+    lam_star = lam0 + frac.clamp(0, 1) * (lam1 - lam0)
+    u = torch.clamp(u_nom + lam_star.unsqueeze(-1) * a, lo, hi)
+    u = torch.where(ok[:, :1], u_at[:, 0], torch.where(feasible.unsqueeze(-1), u, u_at[:, -1]))
+    return u, feasible
+
+
+class SafetyFilter:
+    """``control(t, x, u_nominal) -> u`` of kind ``none``, ``switch`` or ``blend`` (module docstring).
+
+    After each call, ``last_intervened`` (bool ``[B]``) marks the rows whose output differs from the nominal
+    clamped to the box (clamping alone is no intervention), and ``last_value`` holds V(x, t) (NaN for
+    ``none``). Rows where the clamped nominal already meets blend's constraint are returned bit for bit.
+    ``threshold`` is the level the filter protects, for ``switch`` and ``blend`` alike (0: the learned set).
+    """
+
+    def __init__(self, value_function, system: System, gamma: float = 1.0, kind: str = "blend",
+                 threshold: float = 0.0) -> None:
+        if kind not in KINDS:
+            raise ValueError(f"unknown safety filter {kind!r} (expected one of {KINDS})")
+        if system.mode != "avoid":
+            raise ValueError(f"system {system.name}: a safety filter needs an avoid problem, not {system.mode!r}")
+        if not (math.isfinite(gamma) and gamma >= 0) or not math.isfinite(threshold):
+            raise ValueError(f"the filter needs gamma >= 0 and a finite threshold, got {gamma}, {threshold}")
+        self.vf, self.system, self.kind = value_function, system, kind
+        self.gamma, self.threshold = float(gamma), float(threshold)
+        self.last_intervened: torch.Tensor | None = None
+        self.last_value: torch.Tensor | None = None
+
+    def control(self, t: torch.Tensor, x: torch.Tensor, u_nominal: torch.Tensor) -> torch.Tensor:
+        """The filtered control ``[B, m]`` at times ``t [B]`` (the value's clock) and states ``x [B, n]``."""
+        s = self.system
+        u0 = s.clamp_control(x, u_nominal.to(x.dtype))
+        if self.kind == "none":
+            self.last_intervened = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
+            self.last_value = torch.full((x.shape[0],), math.nan, dtype=x.dtype, device=x.device)
+            return u0
+        xc = clip_to_box(s, x)
+        if self.kind == "switch":
+            v = self.vf.value(t, xc).to(x.dtype)
+            low = v < self.threshold
+            u = u0.clone()
+            if bool(low.any()):
+                u[low] = s.clamp_control(x[low], self.vf.safe_control(t[low], xc[low]).to(x.dtype))
+            self.last_intervened, self.last_value = low, v
+            return u
+        v, p = value_and_gradient(self.vf, t, xc)
+        xd, p, ud = x.to(torch.float64), p.to(torch.float64), u0.to(torch.float64)
+        level = -self.gamma * (v.to(torch.float64) - self.threshold)
+        a, b = half_space(s, xd, p, level, ud)
+        meets = (a * ud).sum(-1) >= b
+        self.last_intervened, self.last_value = ~meets, v.to(x.dtype)
+        if bool(meets.all()):
+            return u0
+        lo, hi = s.control_box(xd)
+        u, _ = project(u_nominal.to(torch.float64), a, b, lo, hi)
+        return torch.where(meets.unsqueeze(-1), u0, s.clamp_control(x, u.to(x.dtype)))
+
+
+class MPCFilter:
+    """The sampling MPC (Alg. 1) used online as a least-restrictive filter: ``switch`` with V estimated by MPC.
+
+    At each call it optimises ``iterations`` rounds of ``cfg.samples`` sequences over the horizon T
+    (``ceil(T / cfg.dt)`` steps) from the current states; its best cost ``J = min_k l(x_k)`` under-approximates
+    V(x, 0). Where ``J < threshold`` the first control of the best sequence is applied, else the nominal.
+    (Not ``J`` against the cost of the nominal control held over T: a closed-loop nominal such as pure pursuit,
+    held constant for T, steers into a wall almost everywhere, so that test would intervene almost always.)
+    With ``rows`` (the states' indices in a fixed episode batch) the search starts from the previous call's
+    best sequence, advanced by the ``step_dt`` seconds between calls (default: one MPC step, ``cfg.dt``);
+    without, from :func:`reachcli.labels.mpc.nominal_controls`.
+    """
+
+    kind = "mpc"
+
+    def __init__(self, system: System, cfg: MPCConfig, generator: torch.Generator, iterations: int | None = None,
+                 threshold: float = 0.0, step_dt: float | None = None) -> None:
+        if system.mode != "avoid":
+            raise ValueError(f"system {system.name}: a safety filter needs an avoid problem, not {system.mode!r}")
+        self.system, self.cfg, self.generator = system, cfg, generator
+        self.iterations = int(iterations if iterations is not None else cfg.iterations)
+        self.threshold = float(threshold)
+        self.steps = max(1, int(math.ceil(float(system.horizon) / cfg.dt - 1e-6)))
+        self.advance = float(step_dt) / cfg.dt if step_dt is not None else 1.0  # MPC steps per call
+        self.plan: torch.Tensor | None = None
+        self.carry = 0.0
+        self.last_intervened: torch.Tensor | None = None
+        self.last_value: torch.Tensor | None = None
+
+    def reset(self, batch: int | None = None) -> None:
+        """Forget the warm start (a new set of episodes)."""
+        self.plan, self.carry = None, 0.0
+
+    def control(self, t: torch.Tensor, x: torch.Tensor, u_nominal: torch.Tensor,
+                rows: torch.Tensor | None = None) -> torch.Tensor:
+        s, h = self.system, self.steps
+        if rows is not None and self.plan is not None:
+            self.carry += self.advance
+            shift = min(int(self.carry + 1e-9), h - 1)
+            self.carry -= int(self.carry + 1e-9)
+            prev = self.plan[rows]
+            prev = torch.cat([prev[:, shift:], prev[:, -1:].expand(-1, shift, -1)], 1)
+            nominal = s.clamp_control(x, prev.transpose(0, 1)).transpose(0, 1)
+        else:
+            nominal = mpc.nominal_controls(s, self.cfg, x, h)
+        steps = torch.full((x.shape[0],), h, dtype=torch.long, device=x.device)
+        best_u, cost = mpc.optimize(s, x, steps, nominal.contiguous(), self.cfg, self.iterations, self.generator)
+        if rows is not None:
+            if self.plan is None:
+                self.plan = torch.zeros((int(rows.max()) + 1, h, s.control_dim), dtype=x.dtype, device=x.device)
+            elif int(rows.max()) >= self.plan.shape[0]:
+                pad = self.plan.new_zeros((int(rows.max()) + 1 - self.plan.shape[0], h, s.control_dim))
+                self.plan = torch.cat([self.plan, pad])
+            self.plan[rows] = best_u
+        low = cost < self.threshold
+        self.last_intervened, self.last_value = low, cost
+        return torch.where(low.unsqueeze(-1), s.clamp_control(x, best_u[:, 0]), s.clamp_control(x, u_nominal))

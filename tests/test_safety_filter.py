@@ -1,0 +1,362 @@
+"""Safety filters: blend is the closest feasible box control (against a dense grid), switch switches at the
+threshold, both keep the double integrator off its wall with its exact value where the nominal crashes;
+pure pursuit follows a circle; the stage's report is strict JSON."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from toy_systems import DoubleIntegrator
+
+from reachcli.config import MPCConfig
+from reachcli.errors import ReachError
+from reachcli.pursuit import PurePursuit
+from reachcli.safety_filter import MPCFilter, SafetyFilter, project
+from reachcli.stages import filter as stage
+from reachcli.valuefn import ValueFunction
+from systems.base import ControlAffineSystem, System
+
+
+# ---- systems and value functions of the tests ---------------------------------------------------
+class Skid(ControlAffineSystem):
+    """Three states, two controls with a state-dependent box; G and f0 depend on the state."""
+
+    name = "skid"
+    state_names = ("p", "q", "r")
+    control_names = ("u1", "u2")
+    state_dependent_controls = True
+
+    @property
+    def state_bounds(self) -> torch.Tensor:
+        return torch.tensor([[-2.0, 2.0]] * 3, dtype=torch.float64)
+
+    @property
+    def control_bounds(self) -> torch.Tensor:
+        return torch.tensor([[-1.5, 1.5], [-1.0, 1.5]], dtype=torch.float64)
+
+    def control_box(self, x):
+        lo = torch.stack([-1.0 - 0.5 * torch.tanh(x[..., 0]) ** 2, -0.5 - 0.5 * torch.tanh(x[..., 2]).abs()], -1)
+        hi = torch.stack([1.0 + 0.5 * torch.tanh(x[..., 1]), 1.5 - 0.5 * torch.tanh(x[..., 0]).abs()], -1)
+        return lo, hi
+
+    def open_loop_dynamics(self, x):
+        return torch.stack([x[..., 1], -torch.sin(x[..., 0]), x[..., 2] * x[..., 1]], -1)
+
+    def control_jacobian(self, x):
+        p, r = x[..., 0], x[..., 2]
+        one, zero = torch.ones_like(p), torch.zeros_like(p)
+        rows = [torch.stack([1 + 0.5 * torch.cos(r), 0.3 * one], -1), torch.stack([zero, one], -1),
+                torch.stack([0.5 * torch.sin(p), -0.4 * one], -1)]
+        return torch.stack(rows, -2)
+
+    def boundary(self, x):
+        return x[..., 0] + 1.0
+
+
+class SkidPlain(System):
+    """Skid's dynamics as a general system (no control-affine structure): the filter linearises them."""
+
+    name = "skid_plain"
+    state_names, control_names = Skid.state_names, Skid.control_names
+    state_dependent_controls = True
+    state_bounds, control_bounds = Skid.state_bounds, Skid.control_bounds
+
+    def control_box(self, x):
+        return Skid.control_box(self, x)
+
+    def dynamics(self, x, u):
+        return Skid().dynamics(x, u)
+
+    def boundary(self, x):
+        return x[..., 0] + 1.0
+
+
+class Quadratic(ValueFunction):
+    """V = 0.3 + p - 0.3 q^2 + 0.2 p r, with its gradient in closed form."""
+
+    def __init__(self, system):
+        self.system, self.device, self.attrs = system, torch.device("cpu"), {}
+
+    def value(self, t, x):
+        return 0.3 + x[:, 0] - 0.3 * x[:, 1] ** 2 + 0.2 * x[:, 0] * x[:, 2]
+
+    def gradient(self, t, x):
+        return torch.stack([1 + 0.2 * x[:, 2], -0.6 * x[:, 1], 0.2 * x[:, 0]], -1)
+
+
+class ExactDI(ValueFunction):
+    """The double integrator's exact avoid value: V = min over s in [0, T - t] of x1 + x2 s + s^2 / 2, attained
+    at s* = clip(-x2, 0, T - t); by the envelope theorem grad V = (1, s*)."""
+
+    def __init__(self, system):
+        self.system, self.device, self.attrs = system, torch.device("cpu"), {}
+
+    def _s(self, t, x):
+        return torch.minimum((-x[:, 1]).clamp_min(0), self.system.horizon - t.to(x.dtype))
+
+    def value(self, t, x):
+        s = self._s(t, x)
+        return x[:, 0] + x[:, 1] * s + 0.5 * s**2
+
+    def gradient(self, t, x):
+        return torch.stack([torch.ones_like(x[:, 0]), self._s(t, x)], -1)
+
+
+class WallRacer(DoubleIntegrator):
+    """The double integrator (T = 3 s, long enough to stop from any speed its episodes reach) with a nominal
+    controller that accelerates into the wall."""
+
+    name = "wall_racer"
+
+    def __init__(self, mode: str = "avoid", horizon: float = 3.0) -> None:
+        super().__init__(mode, horizon)
+
+    def nominal_controller(self):
+        return lambda t, x: -torch.ones((x.shape[0], 1), dtype=x.dtype)
+
+    def background_2d(self, xdim, ydim):
+        """The wall (x1 <= 0) as an image under the plot, row 0 at the bottom."""
+        return (np.linspace(-1, 2, 30)[None, :] <= 0).repeat(20, 0).astype(float), (-1.0, 2.0, -2.0, 2.0)
+
+
+def random_inputs(n=400, seed=0):
+    s = Skid()
+    g = torch.Generator().manual_seed(seed)
+    x = s.sample_states(n, g, dtype=torch.float64)
+    cb = s.control_bounds
+    u = cb[:, 0] - 0.3 + torch.rand((n, 2), generator=g, dtype=torch.float64) * (cb[:, 1] - cb[:, 0] + 0.6)
+    return s, x, u
+
+
+# ---- blend -----------------------------------------------------------------------------------------
+def test_blend_is_the_closest_feasible_box_control():
+    """Against a 201 x 201 grid of each state's box: where the clamped nominal meets grad V . f >= -gamma V it
+    comes back bit for bit; elsewhere the output meets it and is at least as close as every feasible grid
+    control (and, the feasible set being convex, each is farther by the projection's inequality); where no
+    box control meets it, the output maximises grad V . f over the box."""
+    s, x, u_nom = random_inputs(250)
+    vf, gamma = Quadratic(s), 1.5
+    t = torch.zeros(x.shape[0], dtype=torch.float64)
+    filt = SafetyFilter(vf, s, gamma=gamma, kind="blend")
+    u = filt.control(t, x, u_nom)
+    v, p = vf.value(t, x), vf.gradient(t, x)
+    lo, hi = s.control_box(x)
+    assert bool(((u >= lo) & (u <= hi)).all())
+    u0 = s.clamp_control(x, u_nom)
+
+    def h(xs, us, k):  # p . f(x, u) + gamma V at state k for controls us [M, 2]
+        return (p[k] * s.dynamics(xs[k].expand(us.shape[0], 3), us)).sum(-1) + gamma * v[k]
+
+    gains = (s.control_jacobian(x) * p.unsqueeze(-1)).sum(-2)
+    best_box = (p * s.open_loop_dynamics(x)).sum(-1) + gamma * v + torch.maximum(gains * lo, gains * hi).sum(-1)
+    cases = {"nominal": 0, "projected": 0, "infeasible": 0}
+    for k in range(x.shape[0]):
+        if h(x, u0[k:k + 1], k) >= 0:
+            cases["nominal"] += 1
+            assert torch.equal(u[k], u0[k]) and not filt.last_intervened[k]
+            inside = bool(((u_nom[k] >= lo[k]) & (u_nom[k] <= hi[k])).all())
+            assert not inside or torch.equal(u[k], u_nom[k])
+            continue
+        assert filt.last_intervened[k]
+        if best_box[k] < 0:
+            cases["infeasible"] += 1
+            assert float(h(x, u[k:k + 1], k)) == pytest.approx(float(best_box[k]), abs=1e-9)
+            continue
+        a1 = torch.linspace(float(lo[k, 0]), float(hi[k, 0]), 201, dtype=torch.float64)
+        a2 = torch.linspace(float(lo[k, 1]), float(hi[k, 1]), 201, dtype=torch.float64)
+        grid = torch.cartesian_prod(a1, a2)
+        ok = h(x, grid, k) >= 0
+        if not bool(ok.any()):  # a sliver between grid points: the exact answer is still feasible
+            assert float(h(x, u[k:k + 1], k)) >= -1e-9
+            continue
+        cases["projected"] += 1
+        assert float(h(x, u[k:k + 1], k)) >= -1e-9
+        d_out = float((u[k] - u_nom[k]).norm())
+        d_grid = (grid[ok] - u_nom[k]).norm(dim=-1)
+        assert d_out <= float(d_grid.min()) + 1e-9
+        assert float(d_grid.min()) <= d_out + 0.03  # the grid's spacing is at most 0.015
+        # ||u_g - u*||^2 <= ||u_g - u_nom||^2 - ||u* - u_nom||^2 for every feasible u_g (projection onto a convex set)
+        gap = (grid[ok] - u[k]).norm(dim=-1) ** 2 - (d_grid**2 - d_out**2)
+        assert float(gap.max()) <= 1e-7
+    assert min(cases.values()) >= 15, cases
+
+
+def test_blend_linearises_a_general_system_exactly_where_it_is_affine():
+    """A system without the control-affine structure (autograd's a and b at the nominal) gets the same controls."""
+    s, x, u_nom = random_inputs(200, seed=1)
+    t = torch.zeros(x.shape[0], dtype=torch.float64)
+    affine = SafetyFilter(Quadratic(s), s, gamma=1.5).control(t, x, u_nom)
+    plain = SafetyFilter(Quadratic(s), SkidPlain(), gamma=1.5).control(t, x, u_nom)
+    torch.testing.assert_close(plain, affine, rtol=0, atol=1e-9)
+
+
+def test_project_handles_zero_gains_and_reports_infeasibility():
+    """a_j = 0 leaves coordinate j at its clipped nominal; b beyond max a . u is infeasible (the maximiser)."""
+    u_nom = torch.tensor([[0.5, 3.0], [0.0, 0.0], [0.2, -0.2]], dtype=torch.float64)
+    a = torch.tensor([[1.0, 0.0], [1.0, 1.0], [0.0, 0.0]], dtype=torch.float64)
+    b = torch.tensor([0.9, 5.0, -1.0], dtype=torch.float64)
+    lo, hi = -torch.ones(3, 2, dtype=torch.float64), torch.ones(3, 2, dtype=torch.float64)
+    u, feasible = project(u_nom, a, b, lo, hi)
+    torch.testing.assert_close(u, torch.tensor([[0.9, 1.0], [1.0, 1.0], [0.2, -0.2]], dtype=torch.float64))
+    assert feasible.tolist() == [True, False, True]
+
+
+# ---- switch ----------------------------------------------------------------------------------------
+def test_switch_uses_the_safe_control_below_the_threshold():
+    s, x, u_nom = random_inputs(300, seed=2)
+    vf = Quadratic(s)
+    t = torch.zeros(x.shape[0], dtype=torch.float64)
+    filt = SafetyFilter(vf, s, kind="switch", threshold=0.2)
+    u = filt.control(t, x, u_nom)
+    low = vf.value(t, x) < 0.2
+    assert 20 <= int(low.sum()) <= 280
+    torch.testing.assert_close(u[low], s.clamp_control(x, vf.safe_control(t, x))[low], rtol=0, atol=0)
+    torch.testing.assert_close(u[~low], s.clamp_control(x, u_nom)[~low], rtol=0, atol=0)
+    assert torch.equal(filt.last_intervened, low)
+    none = SafetyFilter(vf, s, kind="none")
+    assert torch.equal(none.control(t, x, u_nom), s.clamp_control(x, u_nom)) and not none.last_intervened.any()
+
+
+def test_filters_refuse_reach_problems_and_unknown_kinds():
+    with pytest.raises(ValueError, match="avoid"):
+        SafetyFilter(None, DoubleIntegrator(mode="reach"))
+    with pytest.raises(ValueError, match="unknown"):
+        SafetyFilter(None, DoubleIntegrator(), kind="cbf")
+
+
+# ---- episodes with the exact value ----------------------------------------------------------------------
+def wall_starts(n=16, seed=0):
+    s = WallRacer()
+    vf = ExactDI(s)
+    x0 = stage.start_states(s, vf, n, 0.2, torch.Generator().manual_seed(seed), "cpu")
+    return s, vf, x0
+
+
+def test_exact_value_keeps_the_double_integrator_off_its_wall():
+    """From V(x, 0) > 0.2, u = -1 hits the wall within 5 s; blend and switch never do. The switch needs a
+    margin: one RK4 step at dt = 0.01 lowers V by up to 2 |x2| dt (0.04 at |x2| = 2), so it switches at 0.1."""
+    s, vf, x0 = wall_starts()
+    assert bool((vf.value(torch.zeros(16), x0) > 0.2).all())
+    res = stage.evaluate_filters(s, vf, s.nominal_controller(), x0, ("none", "switch", "blend"), 0.01, 600,
+                                 threshold=0.1, method="rk4")
+    assert bool(res["none"].collided.all()) and int(res["none"].intervened.sum()) == 0
+    for name in ("switch", "blend"):
+        ep = res[name]
+        assert not bool(ep.collided.any()), name
+        assert bool((ep.path[..., 0] > 0).all()), name
+        rate = float(ep.intervened.sum() / ep.driven.sum())
+        assert 0.2 < rate < 1.0, (name, rate)
+        assert bool((ep.driven == 600).all())
+    # distance is the path length in x1 (no state named v): the none episodes stop at the wall
+    assert bool((res["none"].distance > 0).all()) and bool((res["none"].driven < 600).all())
+
+
+@pytest.mark.slow
+def test_the_online_mpc_keeps_it_off_the_wall_too():
+    s, vf, x0 = wall_starts(8, seed=1)
+    cfg = MPCConfig(samples=64, dt=0.05)
+    g = torch.Generator().manual_seed(0)
+    res = stage.evaluate_filters(s, vf, s.nominal_controller(), x0, ("mpc",), 0.01, 500, threshold=0.15,
+                                 method="rk4", mpc_cfg=cfg, generator=g, mpc_iterations=2)
+    assert not bool(res["mpc"].collided.any())
+    assert 0.1 < float(res["mpc"].intervened.sum() / res["mpc"].driven.sum()) < 1.0
+    filt = MPCFilter(s, cfg, g, 2, 0.15)
+    assert len(stage.latency(filt, s.nominal_controller(), x0[:5])) == 5
+
+
+# ---- pure pursuit -----------------------------------------------------------------------------------------
+def test_pure_pursuit_follows_a_circle():
+    """A kinematic car (x, y, delta, v, psi) at 2 m/s on a circle of radius 5 m, from on and 0.5 m off the
+    line: after 4 s it stays within 5 cm of the circle, at the target speed, going round counterclockwise."""
+    radius, wheelbase = 5.0, 0.33
+    th = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    pp = PurePursuit(np.stack([radius * np.cos(th), radius * np.sin(th)], 1), wheelbase, lookahead=1.0, speed=2.0,
+                     max_steer=0.4)
+    x = torch.tensor([[5.0, 0.0, 0.0, 2.0, math.pi / 2], [5.5, 0.0, 0.0, 0.0, math.pi / 2],
+                      [0.0, -4.6, 0.1, 1.0, 0.3]], dtype=torch.float64)
+    dt, turned, worst = 0.01, torch.zeros(3, dtype=torch.float64), 0.0
+    for k in range(2000):
+        u = pp(torch.full((3,), k * dt), x)
+        u = torch.stack([u[:, 0].clamp(-3.2, 3.2), u[:, 1].clamp(-5, 5)], -1)
+        dx = torch.stack([x[:, 3] * torch.cos(x[:, 4]), x[:, 3] * torch.sin(x[:, 4]), u[:, 0], u[:, 1],
+                          x[:, 3] * torch.tan(x[:, 2]) / wheelbase], -1)
+        ang0 = torch.atan2(x[:, 1], x[:, 0])
+        x = x + dt * dx
+        turned += torch.remainder(torch.atan2(x[:, 1], x[:, 0]) - ang0 + math.pi, 2 * math.pi) - math.pi
+        if k * dt >= 4.0:
+            worst = max(worst, float((x[:, :2].norm(dim=-1) - radius).abs().max()))
+    assert worst < 0.05
+    torch.testing.assert_close(x[:, 3], torch.full((3,), 2.0, dtype=torch.float64), atol=1e-3, rtol=0)
+    assert bool((turned > 2 * math.pi).all())  # 40 m in 20 s: more than one lap of 31.4 m
+
+
+def test_pure_pursuit_slows_for_curvature():
+    th = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    line = np.stack([5 * np.cos(th), 5 * np.sin(th)], 1)
+    pp = PurePursuit(line, 0.33, 1.0, speed=10.0, lateral_accel=5.0)
+    torch.testing.assert_close(pp.v_point, torch.full((400,), 5.0, dtype=torch.float64), rtol=1e-3, atol=0)
+    x = torch.tensor([[5.0, 0.0, 0.0, 5.0, math.pi / 2]], dtype=torch.float64)
+    assert float(pp(torch.zeros(1), x)[0, 1]) == pytest.approx(0.0, abs=0.02)  # at v = sqrt(a R): no acceleration
+
+
+# ---- the stage -----------------------------------------------------------------------------------------
+def write_exact_checkpoint(path):
+    """WallRacer's exact value on a grid, as a ground-truth file (a value function the stage can load)."""
+    from reachcli.artifacts import system_attrs, write_groundtruth
+
+    s = WallRacer()
+    axes = [np.linspace(-1.0, 2.0, 61), np.linspace(-2.0, 2.0, 81)]
+    xx = torch.cartesian_prod(torch.tensor(axes[0]), torch.tensor(axes[1]))
+    v0 = ExactDI(s).value(torch.zeros(xx.shape[0], dtype=torch.float64), xx).numpy().reshape(61, 81)
+    lx = np.broadcast_to(axes[0][:, None], (61, 81))
+    write_groundtruth(path, axes, np.array([0.0, 3.0]), np.stack([v0, lx]),
+                      {"system": "test_safety_filter:WallRacer", **system_attrs(s)})
+    return path
+
+
+def test_the_stage_writes_a_strict_json_report_and_a_plot(tmp_path):
+    from reachcli.artifacts import write_json
+    from reachcli.config import load_config
+
+    ck = write_exact_checkpoint(tmp_path / "v.h5")
+    write_json(tmp_path / "verify.json", {"verified_set": "level", "delta": 0.25, "method": "scenario",
+                                          "system": "wall_racer"})
+    cfg = load_config(None, None, ["verify.integrator=rk4", "mpc.dt=0.1", "mpc.samples=32"],
+                      system="test_safety_filter:WallRacer")
+    out = tmp_path / "filter" / "filter.json"
+    report = stage.run_filter(cfg, ck, out, episodes=4, horizon_s=2.0, dt=0.02, log=lambda m: None,
+                              verify_json=tmp_path / "verify.json", threshold=0.1, latency_samples=10)
+    on_disk = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"non-strict JSON: {c}"))
+    assert on_disk == json.loads(json.dumps(report))
+    for key in ("episodes", "horizon_s", "dt", "gamma", "threshold", "delta", "system", "model", "seed",
+                "torch_version", "torch_threads", "filters"):
+        assert key in on_disk, key
+    assert on_disk["delta"] == 0.25 and on_disk["episodes"] == 4 and on_disk["system"] == "wall_racer"
+    assert list(on_disk["filters"]) == list(stage.FILTERS)
+    for name, r in on_disk["filters"].items():
+        for key in ("collision_rate", "mean_distance_m", "intervention_rate", "latency_ms_median", "latency_ms_p99",
+                    "collisions", "distances"):
+            assert key in r, (name, key)
+        assert len(r["distances"]) == 4 and r["latency_calls"] == 10
+        assert r["latency_ms_p99"] >= r["latency_ms_median"] > 0
+    assert on_disk["filters"]["none"]["intervention_rate"] == 0.0
+    assert on_disk["filters"]["blend"]["collisions"] == 0
+    assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_stage_refuses_in_one_line(tmp_path):
+    from reachcli.artifacts import write_json
+    from reachcli.config import load_config
+
+    cfg = load_config(None, None, [], system="toy_systems:DoubleIntegrator")
+    with pytest.raises(ReachError, match="no nominal controller"):
+        stage.run_filter(cfg, tmp_path / "missing.pt", tmp_path / "f.json")
+    cfg = load_config(None, None, [], system="test_safety_filter:WallRacer")
+    write_json(tmp_path / "verify.json", {"verified_set": "empty", "delta": None, "method": "scenario"})
+    with pytest.raises(ReachError, match="empty"):
+        stage.run_filter(cfg, tmp_path / "missing.pt", tmp_path / "f.json", verify_json=tmp_path / "verify.json")
+    with pytest.raises(ReachError, match="filters"):
+        stage.run_filter(cfg, tmp_path / "missing.pt", tmp_path / "f.json", filters=("cbf",))
+    assert not (tmp_path / "f.json").exists()
