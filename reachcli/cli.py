@@ -253,6 +253,7 @@ def filter_cmd(
     filters: Annotated[str | None, typer.Option("--filters", help="Comma-separated: none,switch,blend,mpc.")] = None,
 ) -> None:
     """The learned value as a safety filter: a racing nominal controller, unfiltered and filtered, over episodes."""
+    from reachcli.report import format_filter
     from reachcli.stages import filter as flt
 
     chosen = filters.split(",") if filters is not None else None
@@ -266,7 +267,7 @@ def filter_cmd(
     r = flt.run_filter(case.cfg, model, path, fc.episodes, fc.filters, fc.horizon, fc.dt,
                        log=lambda m: typer.echo(m, err=True), verify_json=verify_json, gamma=fc.gamma,
                        threshold=fc.threshold, latency_samples=fc.latency_samples)
-    typer.echo(flt.format_table(r))
+    typer.echo(format_filter(r))
     _done(path, f"{len(r['filters'])} filters x {r['episodes']} episodes of {r['horizon_s']:g} s")
 
 

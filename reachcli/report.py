@@ -95,6 +95,10 @@ def summary(folder: str | Path) -> str:
             ck = load_checkpoint(path)
             sec = float(ck.get("seconds", 0.0))
             extra = f"{ck['step']:,} steps, lambda {ck['lambda']:.3g}"
+        elif st.name == "filter":
+            r = read_json(path)
+            sec = float(r.get("seconds", 0.0))
+            extra = f"{len(r.get('filters', {}))} filters x {r.get('episodes')} episodes of {r.get('horizon_s')} s"
         else:
             r = read_json(path)
             sec = float(r.get("seconds", 0.0))
@@ -109,4 +113,19 @@ def summary(folder: str | Path) -> str:
         from reachcli.stages.evaluate import read_report
 
         lines += ["", format_report(read_report(vj))]
+    fj = folder / output("filter")
+    if fj.exists():
+        lines += ["", format_filter(read_json(fj))]
     return "\n".join(lines)
+
+
+def format_filter(report: dict) -> str:
+    """The printed table of a filter report: one row per filter."""
+    rows = [("filter", "collisions", "mean distance", "interventions", "latency median / p99")]
+    for name, f in report["filters"].items():
+        lat = (f"{f['latency_ms_median']:.2f} / {f['latency_ms_p99']:.2f} ms"
+               if f.get("latency_ms_median") is not None else "-")
+        rows.append((name, f"{f['collisions']} / {f['episodes']} ({100 * f['collision_rate']:.0f}%)",
+                     f"{f['mean_distance_m']:.1f} m", f"{100 * f['intervention_rate']:.1f}%", lat))
+    w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  " + "  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows)

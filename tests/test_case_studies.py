@@ -122,3 +122,34 @@ def test_a_users_own_system_runs_the_whole_chain(tmp_path):
     code = f"import reachcli; reachcli.load_value_function({str(p['fin.pt'])!r})"
     elsewhere = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert elsewhere.returncode != 0 and "cannot import module 'examples.dubins3d'" in elsewhere.stderr
+
+
+@pytest.mark.slow
+def test_f1tenth_smoke_pipeline_and_its_safety_filter(tmp_path):
+    """The car's chain on its own circuit, the x-y slice over the track, a short filter run and the export."""
+    from reachcli.export import load_program
+    from reachcli.stages import filter as flt
+
+    cfg, p, report = _pipeline("f1tenth", tmp_path, ground_truth=False)
+    system = stages.build_system(cfg)
+    labels = read_labels(p["mpc.h5"], system)
+    assert float(system.boundary(torch.as_tensor(labels.x)).min()) >= -1.0  # MPC states near the track
+    assert set(report["slices"]) == {"v8-east", "v8-north"}
+    vf = load_value_function(p["fin.pt"])
+    out = plots.plot_slice(system, vf, tmp_path / "xy.png", "x", "y", cfg.verify.slices["v8-east"], rollouts=2)
+    assert out.stat().st_size > 10_000
+    r = flt.run_filter(cfg, p["fin.pt"], tmp_path / "filter.json", episodes=3, filters=("none", "blend", "mpc"),
+                       horizon_s=1.0, log=lambda m: None, latency_samples=5)
+    rep = json.loads((tmp_path / "filter.json").read_text(), parse_constant=lambda c: 1 / 0)
+    assert rep["episodes"] == 3 and set(rep["filters"]) == {"none", "blend", "mpc"} == set(r["filters"])
+    keys = {"collision_rate", "mean_distance_m", "intervention_rate", "latency_ms_median", "latency_ms_p99"}
+    assert all(keys <= set(f) for f in rep["filters"].values())
+    assert (tmp_path / "filter.png").stat().st_size > 10_000
+    r = reach("export", p["fin.pt"], "--out", tmp_path / "car.pt2")
+    assert r.returncode == 0, r.stderr
+    program, meta = load_program(tmp_path / "car.pt2")
+    x = system.sample_states(16, torch.Generator().manual_seed(0), verify=True)
+    v, g = program(torch.zeros(16), x)
+    torch.testing.assert_close(v, vf.value(torch.zeros(16), x), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(g, vf.gradient(torch.zeros(16), x), rtol=1e-4, atol=1e-5)
+    assert meta["system"] == "f1tenth"

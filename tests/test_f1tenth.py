@@ -137,3 +137,16 @@ def test_the_failure_function_has_the_track_gradient(car):
         fd = (car.boundary(x.detach() + d) - car.boundary(x.detach() - d)) / (2 * eps)
         ok = (fd - g[:, i]).abs() < 1e-3 + 1e-3 * g[:, i].abs()
         assert float(ok.double().mean()) > 0.97  # a few points sit on a kink of the distance (the medial axis)
+
+
+def test_the_f1tenth_gym_example_map_loads_as_the_issue_says():
+    """--set system_params.map=.../example_map.yaml --set system_params.start=[0.0,0.0] (read from ../shared)."""
+    from conftest import ROOT
+
+    gym = ROOT.parent / "shared" / "data" / "f1tenth" / "example_map.yaml"
+    if not gym.is_file():
+        pytest.skip(f"{gym} is absent (it is never committed)")
+    car = F1Tenth(map=str(gym), start=(0.0, 0.0))
+    sb = car.state_bounds
+    assert 50 < float(sb[0, 1] - sb[0, 0]) < 62 and 40 < float(sb[1, 1] - sb[1, 0]) < 52
+    assert float(car.boundary(torch.tensor([[0.0, 0.0, 0, 5, 0, 0, 0]])).item()) > 0

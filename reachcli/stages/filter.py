@@ -339,14 +339,3 @@ def plot_episodes(system: System, results: dict[str, Episodes], out: str | Path,
         plt.close(fig)
     return out
 
-
-def format_table(report: dict) -> str:
-    """The printed table of a filter report: one row per filter."""
-    rows = [("filter", "collisions", "mean distance", "interventions", "latency median / p99")]
-    for name, f in report["filters"].items():
-        lat = (f"{f['latency_ms_median']:.2f} / {f['latency_ms_p99']:.2f} ms"
-               if f.get("latency_ms_median") is not None else "-")
-        rows.append((name, f"{f['collisions']} / {f['episodes']} ({100 * f['collision_rate']:.0f}%)",
-                     f"{f['mean_distance_m']:.1f} m", f"{100 * f['intervention_rate']:.1f}%", lat))
-    w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    return "\n".join("  " + "  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows)
