@@ -94,6 +94,9 @@ artifacts/%/plots/training.png: artifacts/%/verify.json $(CFG)/plot | $(STAMP)
 	$(REACH) plot $(RUN) --checkpoint artifacts/$*/finetune.pt --verify $< $(GT_ARG) \
 	  $(PLOT_$(CASE)) --out artifacts/$*/plots
 
+%-compare: $$(call DIR,%)/verify.json  # the paper's Table II for a case: make drone2d-compare
+	$(REACH) compare --config $(call CONFIG_OF,$*) --profile $(PROFILE) $(if $(SEED),--seed $(SEED))
+
 drone2d-ablation: $(D2)/boot.h5 $(D2)/groundtruth.h5
 	$(REACH) ablation --config pipelines/drone2d.yaml --profile $(PROFILE) $(if $(SEED),--seed $(SEED))
 

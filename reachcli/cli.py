@@ -32,7 +32,8 @@ FLAGS = {"shard": "--shard", "from_time": "--from-time", "to_time": "--to-time",
          "variants": "--variant", "checkpoint": "--checkpoint", "device": "--device", "seed": "--seed",
          "system": "--system", "verify.epsilon": "--epsilon", "verify.beta": "--beta",
          "verify.method": "--method", "filter.episodes": "--episodes", "filter.filters": "--filters",
-         "filters": "--filters", "episodes": "--episodes"}
+         "filters": "--filters", "episodes": "--episodes",
+         "methods": "--method"}
 
 SystemOpt = Annotated[str | None, typer.Option("--system", help="System name, or package.module:ClassName.")]
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="Pipeline YAML (default pipelines/<system>.yaml).")]
@@ -334,6 +335,23 @@ def ablation_cmd(
     rows = abl.ablation(lambda extra: Case(system, config, profile, [*(set_ or []), *extra], seed, device).cfg,
                         case.folder, variant, log=lambda m: typer.echo(m, err=True))
     typer.echo(abl.format_table(rows, next(iter(case.cfg.verify.slices), "slice")))
+
+
+@app.command("compare")
+def compare_cmd(
+    system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
+    seed: SeedOpt = None, device: DeviceOpt = None,
+    method: Annotated[list[str] | None, typer.Option("--method", help="A method to run (default: all).")] = None,
+) -> None:
+    """The paper's Table II: vanilla DeepReach, MPC distillation and a neural CBF beside the case's pipeline."""
+    from reachcli.stages import compare as cmp
+
+    case = Case(system, config, profile, set_, seed, device)
+    case.start("compare", case.folder / "compare.json")
+    table = cmp.compare(lambda extra: Case(system, config, profile, [*(set_ or []), *extra], seed, device).cfg,
+                        case.folder, method, log=lambda m: typer.echo(m, err=True))
+    typer.echo(cmp.format_table(table))
+    _done(case.folder / "compare.json", f"{len(table['rows'])} methods at {table['budget_steps']:,} training steps")
 
 
 @app.command("stamp")

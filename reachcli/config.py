@@ -225,6 +225,16 @@ class FilterConfig:
 
 
 @dataclass
+class CompareConfig:
+    """The paper's comparison (Table II): what the baselines need beyond the case's own settings."""
+
+    distill_states: PosInt = 50000  # MPC initial states of the distillation's denser label set
+    rollout_samples: PosInt = 75683  # uniform states of each method's learned set rolled out under its controller
+    cbf_lr: PosFloat = 1e-3  # the neural CBF's Adam rate (neural_clbf's primal_learning_rate)
+    cbf_alpha: PosFloat = 1.0  # its decrease condition max_u grad h . f + alpha h >= 0 (neural_clbf's cbf_lambda)
+
+
+@dataclass
 class Config:
     """A whole pipeline: the system and every stage's parameters."""
 
@@ -242,6 +252,7 @@ class Config:
     finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
+    compare: CompareConfig = field(default_factory=CompareConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -42,6 +42,9 @@ STAGES = (
     Stage("verify", "verify.json", ("finetune.pt", "groundtruth.h5"), SYSTEM + ("seed", "verify")),
     Stage("plot", "plots/training.png", ("verify.json", "finetune.pt"), SYSTEM + ("verify",)),
     Stage("filter", "filter.json", ("finetune.pt", "verify.json"), SYSTEM + ("seed", "filter", "mpc")),
+    Stage("compare", "compare.json", ("finetune.pt", "verify.json", "boot.h5"),
+          SYSTEM + ("seed", "compare", "mpc", "bootstrap", "model", "train", "pretrain", "curriculum", "finetune",
+                    "verify")),
 )
 BY_NAME = {s.name: s for s in STAGES}
 TRAINING = ("pretrain", "curriculum", "finetune")

@@ -21,13 +21,14 @@ def test_every_stage_reads_the_system_and_every_config_section_is_read():
 
 
 @pytest.mark.parametrize("edit, rerun", [
-    (["verify.rounds=2"], {"verify", "plot"}),
-    (["mpc.samples=8"], {"gen-mpc", "curriculum", "refine", "finetune", "filter"}),  # the MPC filter reads mpc
+    (["verify.rounds=2"], {"verify", "plot", "compare"}),
+    (["mpc.samples=8"], {"gen-mpc", "curriculum", "refine", "finetune", "filter", "compare"}),  # filter: its MPC
     (["filter.episodes=5"], {"filter"}),
-    (["finetune.lr=3e-6"], {"finetune"}),
+    (["finetune.lr=3e-6"], {"finetune", "compare"}),
+    (["compare.cbf_lr=1e-4"], {"compare"}),
     (["ground_truth.cfl=0.5"], {"ground-truth"}),
-    (["train.lr=1e-4"], {"pretrain", "curriculum", "finetune"}),
-    (["seed=3"], {"gen-mpc", "pretrain", "curriculum", "refine", "finetune", "verify", "filter"}),
+    (["train.lr=1e-4"], {"pretrain", "curriculum", "finetune", "compare"}),
+    (["seed=3"], {"gen-mpc", "pretrain", "curriculum", "refine", "finetune", "verify", "filter", "compare"}),
     (["device=cuda"], set()),
 ])
 def test_stamps_change_only_for_the_stages_that_read_the_edited_section(tmp_path, edit, rerun):

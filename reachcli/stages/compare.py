@@ -1,0 +1,181 @@
+"""The paper's Table II: the proposed method against vanilla DeepReach, MPC distillation and a neural CBF.
+
+Every method gets the case's network and the same number of training steps (pretrain + curriculum +
+finetune of the config): vanilla DeepReach spends them all on the residual with the time curriculum and
+no labels; MPC distillation on a supervised fit over the whole window to a denser MPC label set
+(``compare.distill_states`` initial states); the neural CBF on its barrier loss, with the states of the
+case's label set whose full-horizon MPC label is above 0 as its safe samples. Value functions are
+verified by the same ``verify``; the CBF's set {h > 0} cannot be (it is not a value function), so its
+learned volume is reported as the paper does, and beside it, for every method, how often its own safe
+controller fails from uniform states of its own learned set (``rollout_failure_rate``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+from reachcli import cbf, rng
+from reachcli import verify as ver
+from reachcli.artifacts import read_json, read_labels, write_json
+from reachcli.checkpoint import load_checkpoint
+from reachcli.config import Config
+from reachcli.errors import ArgumentError, ReachError
+from reachcli.files import atomic_buffer, write_bytes
+from reachcli.load import load_value_function
+from reachcli.model import ModelConfig
+from reachcli.pipeline import output
+from reachcli.stages import data, evaluate, training
+from reachcli.stages.common import build_system, resolve_device
+
+METHODS = ("proposed", "vanilla", "distillation", "neural_cbf")
+
+
+def budget(cfg: Config) -> int:
+    """The training steps every method gets: the proposed method's pretrain + curriculum + finetune."""
+    return cfg.pretrain.steps + cfg.curriculum.steps + cfg.finetune.steps
+
+
+def overrides(method: str, cfg: Config) -> list[str]:
+    """The ``--set`` items that make a method's config from the case's."""
+    n = budget(cfg)
+    if method == "vanilla":
+        return ["curriculum.use_data=false", "curriculum.refine=false", "pretrain.steps=0", "finetune.steps=0",
+                f"curriculum.steps={n}"]
+    if method == "distillation":
+        return [f"pretrain.steps={n}", f"mpc.num_states={cfg.compare.distill_states}"]
+    return []
+
+
+def _failure_rate(system, vf, cfg: Config, g: torch.Generator, device) -> tuple[float | None, int]:
+    """The share of ``compare.rollout_samples`` uniform states inside {V > 0} (the method's own learned set) whose
+    own safe-controller rollout over [0, T] fails; None when the learned set is (nearly) empty."""
+    n = cfg.compare.rollout_samples
+    x, _ = ver.sample_in_set(system, vf, 0.0, n, cfg.verify, g, device)
+    if x is None:
+        return None, 0
+    return float(ver.violations(system, vf, x, cfg.verify).double().mean()), n
+
+
+def _value_row(method: str, cfg: Config, model: Path, report: dict, seconds: float, device, g) -> dict:
+    system = build_system(cfg)
+    vf = load_value_function(model, device=device)
+    rate, n = _failure_rate(system, vf, cfg, g, device)
+    first = next(iter(report["slices"].values()), None)
+    return {"method": method, "learned_volume": report["learned_volume"],
+            "recovered_volume": report["recovered_volume"], "verified_set": report["verified_set"],
+            "delta": report["delta"], "mse": (report.get("ground_truth") or {}).get("mse"),
+            "rollout_failure_rate": rate, "rollout_samples": n, "train_seconds": seconds,
+            "slice_learned": first["learned_volume"] if first else None,
+            "slice_recovered": first["recovered_volume"] if first else None, "model": str(model)}
+
+
+def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
+    """Train the barrier on the case's labels (safe: full-horizon MPC labels above 0), then judge {h > 0}."""
+    system = build_system(cfg)
+    if system.mode != "avoid":
+        raise ReachError(f"compare: a CBF is an avoid construct; {system.name} is a {system.mode} problem")
+    labels = read_labels(base / output("bootstrap"), system)
+    t, v = torch.as_tensor(labels.t), torch.as_tensor(labels.v)
+    safe = torch.as_tensor(labels.x)[(v > 0) & (t <= 0.1 * float(system.horizon))].to(device)
+    if safe.shape[0] < 10:
+        raise ReachError(f"{base / output('bootstrap')}: fewer than 10 full-horizon labels above 0 for the CBF")
+    torch.manual_seed(cfg.seed)
+    mc = cfg.model
+    model = cbf.BarrierNetwork(system, ModelConfig(width=mc.width, hidden_layers=mc.hidden_layers, omega=mc.omega,
+                                                   output_scale=1.0, drop_inputs=list(mc.drop_inputs))).to(device)
+    t0 = time.perf_counter()
+    cbf.train_cbf(system, model, safe, budget(cfg), lr=cfg.compare.cbf_lr, batch=cfg.train.data_points,
+                  generator=g, device=device, alpha=cfg.compare.cbf_alpha)
+    seconds = time.perf_counter() - t0
+    with atomic_buffer(d / "cbf.pt") as buf:
+        torch.save({"kind": "cbf", "model": model.state_dict(), "system": cfg.system, "seconds": seconds}, buf)
+    vf = cbf.CBFValueFunction(model)
+    vols = ver.volumes(system, vf, ver.Verified("empty"), cfg.verify.volume_samples, g, device)
+    rate, n = _failure_rate(system, vf, cfg, g, device)
+    first = next(iter(cfg.verify.slices.items()), None)
+    sl = ver.volumes(system, vf, ver.Verified("empty"), cfg.verify.volume_samples, g, device, first[1]) \
+        if first else None
+    log(f"neural_cbf: learned volume {100 * vols['learned_volume']:.2f}% in {seconds:.0f} s")
+    return {"method": "neural_cbf", "learned_volume": vols["learned_volume"], "recovered_volume": None,
+            "verified_set": None, "delta": None, "mse": None, "rollout_failure_rate": rate, "rollout_samples": n,
+            "train_seconds": seconds, "slice_learned": sl["learned_volume"] if sl else None,
+            "slice_recovered": None, "model": str(d / "cbf.pt")}
+
+
+def compare(make_config: Callable[[list[str]], Config], base: str | Path, methods: list[str] | None = None,
+            log=print) -> dict:
+    """Train the methods that are missing under ``base/compare/<method>``, verify them, and write Table II to
+    ``base/compare.json`` and ``base/compare.md``. The proposed method is the case's own pipeline in ``base``."""
+    base = Path(base)
+    names = list(methods or METHODS)
+    bad = [m for m in names if m not in METHODS]
+    if bad:
+        raise ArgumentError("methods", f"{bad}: expected some of {list(METHODS)}")
+    cfg = make_config([])
+    system = build_system(cfg)
+    if system.mode != "avoid" and "neural_cbf" in names and methods is None:
+        names.remove("neural_cbf")  # as in the paper: no CBF row for a reach problem
+    device = resolve_device(cfg.device)
+    gt = base / output("ground-truth")
+    gt = gt if gt.exists() else None
+    for need in ("bootstrap", "finetune", "verify"):
+        if not (base / output(need)).exists():
+            raise ReachError(f"compare: {base / output(need)} is missing: run the case's pipeline first "
+                             f"(make {cfg.system} or the stages)")
+    g = rng.generator(device, rng.stream_seed(cfg.seed, 5000))
+    rows = []
+    for name in names:
+        d = base / "compare" / name
+        d.mkdir(parents=True, exist_ok=True)
+        if name == "proposed":
+            secs = sum(float(load_checkpoint(base / output(s)).get("seconds", 0.0))
+                       for s in ("pretrain", "curriculum", "finetune") if (base / output(s)).exists())
+            rows.append(_value_row(name, cfg, base / output("finetune"), read_json(base / output("verify")), secs,
+                                   device, g))
+        elif name == "neural_cbf":
+            rows.append(_cbf_row(cfg, base, d, device, g, log))
+        else:
+            mc = make_config(overrides(name, cfg))
+            if name == "vanilla":
+                model = d / output("curriculum")
+                if not model.exists():
+                    training.curriculum(mc, None, None, model)
+            else:
+                labels = d / output("bootstrap")
+                if not labels.exists():
+                    data.gen_mpc(mc, d / output("gen-mpc"))
+                    data.bootstrap(mc, d / output("gen-mpc"), labels)
+                model = d / output("pretrain")
+                if not model.exists():
+                    training.pretrain(mc, labels, model)
+            report = evaluate.verify(mc, model, d / output("verify"), None, gt, log=log)
+            rows.append(_value_row(name, mc, model, report, float(load_checkpoint(model).get("seconds", 0.0)),
+                                   device, g))
+    table = {"system": cfg.system, "budget_steps": budget(cfg), "seed": cfg.seed,
+             "slice": next(iter(cfg.verify.slices), None), "rows": rows}
+    write_json(base / "compare.json", table)
+    write_bytes(base / "compare.md", (format_table(table) + "\n").encode())
+    return table
+
+
+def _pct(v) -> str:
+    return "-" if v is None else f"{100 * v:.2f}%"
+
+
+def format_table(table: dict) -> str:
+    """Table II as markdown: learned and recovered volumes, MSE, own-controller failures, training time."""
+    sl = table.get("slice")
+    head = ["method", "learned", "recovered", *([f"{sl} learned / recovered"] if sl else []), "MSE",
+            "own-controller failures", "train s"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in table["rows"]:
+        mse = "-" if r["mse"] is None else f"{r['mse']:.4f}"
+        cells = [r["method"], _pct(r["learned_volume"]), _pct(r["recovered_volume"]),
+                 *([f"{_pct(r['slice_learned'])} / {_pct(r['slice_recovered'])}"] if sl else []), mse,
+                 _pct(r["rollout_failure_rate"]), f"{r['train_seconds']:.0f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)

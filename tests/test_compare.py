@@ -1,0 +1,58 @@
+"""The paper's comparison (Table II): each baseline trained on the case's budget, the table from the artifacts."""
+
+import json
+
+import pytest
+from conftest import PIPELINE
+
+from reachcli import stages
+from reachcli.artifacts import read_attrs
+from reachcli.checkpoint import load_checkpoint
+from reachcli.config import load_config
+from reachcli.stages import compare
+
+
+def test_every_baseline_gets_the_proposed_methods_training_steps():
+    cfg = load_config(PIPELINE, "cpu")
+    n = cfg.pretrain.steps + cfg.curriculum.steps + cfg.finetune.steps
+    assert compare.budget(cfg) == n
+    vanilla = load_config(PIPELINE, "cpu", compare.overrides("vanilla", cfg))
+    assert (vanilla.pretrain.steps, vanilla.curriculum.steps, vanilla.finetune.steps) == (0, n, 0)
+    assert not vanilla.curriculum.use_data and vanilla.curriculum.time_curriculum
+    distill = load_config(PIPELINE, "cpu", compare.overrides("distillation", cfg))
+    assert distill.pretrain.steps == n and distill.mpc.num_states == cfg.compare.distill_states
+
+
+@pytest.mark.slow
+def test_compare_end_to_end_on_the_smoke_profile(tmp_path):
+    extra = ["compare.distill_states=200", "compare.rollout_samples=500"]
+    cfg = load_config(PIPELINE, "smoke", extra)
+    b = tmp_path
+    stages.gen_mpc(cfg, b / "mpc.h5")
+    stages.bootstrap(cfg, b / "mpc.h5", b / "boot.h5")
+    stages.pretrain(cfg, b / "boot.h5", b / "pretrain.pt")
+    stages.curriculum(cfg, b / "boot.h5", b / "pretrain.pt", b / "curriculum.pt")
+    stages.finetune(cfg, b / "curriculum.pt", b / "finetune.pt")
+    stages.ground_truth(cfg, b / "groundtruth.h5")
+    mine = stages.verify(cfg, b / "finetune.pt", b / "verify.json", None, b / "groundtruth.h5", log=lambda m: None)
+    table = compare.compare(lambda more: load_config(PIPELINE, "smoke", [*extra, *more]), b, log=lambda m: None)
+    rows = {r["method"]: r for r in table["rows"]}
+    assert list(rows) == list(compare.METHODS)
+    # the columns come from the artifacts
+    assert rows["proposed"]["learned_volume"] == mine["learned_volume"]
+    assert rows["proposed"]["mse"] == mine["ground_truth"]["mse"]
+    n = compare.budget(cfg)
+    van = load_checkpoint(b / "compare" / "vanilla" / "curriculum.pt")
+    assert (van["phase"], van["step"]) == ("curriculum", n)
+    dis = load_checkpoint(b / "compare" / "distillation" / "pretrain.pt")
+    assert (dis["phase"], dis["step"]) == ("pretrain", n)
+    assert read_attrs(b / "compare" / "distillation" / "mpc.h5")["num_states"] == 200
+    for name in ("vanilla", "distillation"):
+        rep = json.loads((b / "compare" / name / "verify.json").read_text())
+        assert rows[name]["recovered_volume"] == rep["recovered_volume"] and rows[name]["mse"] is not None
+    cbf = rows["neural_cbf"]
+    assert cbf["recovered_volume"] is None and cbf["mse"] is None and 0 <= cbf["learned_volume"] <= 1
+    assert all(r["rollout_samples"] in (0, 500) for r in rows.values())
+    md = (b / "compare.md").read_text().splitlines()
+    assert len(md) == 2 + 4 and md[0].startswith("| method | learned | recovered | K=12")
+    assert json.loads((b / "compare.json").read_text()) == json.loads(json.dumps(table))
