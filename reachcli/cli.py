@@ -342,10 +342,14 @@ def compare_cmd(
     system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
     seed: SeedOpt = None, device: DeviceOpt = None,
     method: Annotated[list[str] | None, typer.Option("--method", help="A method to run (default: all).")] = None,
+    all_: Annotated[bool, typer.Option("--all", help="Gather every case's compare.json of the profile.")] = False,
 ) -> None:
     """The paper's Table II: vanilla DeepReach, MPC distillation and a neural CBF beside the case's pipeline."""
     from reachcli.stages import compare as cmp
 
+    if all_:
+        typer.echo(cmp.gather("artifacts", profile or "cpu"))
+        return
     case = Case(system, config, profile, set_, seed, device)
     case.start("compare", case.folder / "compare.json")
     table = cmp.compare(lambda extra: Case(system, config, profile, [*(set_ or []), *extra], seed, device).cfg,

@@ -162,3 +162,52 @@ def _save(fig, out: str | Path) -> Path:
     finally:
         plt.close(fig)
     return out
+
+
+def plot_panels(system: System, panels: list[dict], out: str | Path, xdim: str, ydim: str, spec: dict,
+                truth=None, title: str = "") -> Path:
+    """The paper's Fig. 3: one slice per method side by side. Each panel is ``{"title", "vf", "delta"}`` (a value
+    function: its V = 0 dashed, its verified level solid) or ``{"title", "labels"}`` (a label set near the slice);
+    the truth's boundary in gold on every panel."""
+    i, j = system.state_names.index(xdim), system.state_names.index(ydim)
+    xs, ys, states = slice_grid(system, i, j, spec)
+    tt = torch.zeros(states.shape[0])
+    g = truth.value(tt.double(), states.double()).detach().cpu().numpy().reshape(len(ys), len(xs)) \
+        if truth is not None else None
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels), 3.4), constrained_layout=True,
+                             squeeze=False)
+    cmap = "RdBu" if system.sign > 0 else "RdBu_r"
+    for ax, panel in zip(axes[0], panels, strict=True):
+        if panel.get("vf") is not None:
+            v = panel["vf"].value(tt, states).detach().cpu().numpy().reshape(len(ys), len(xs))
+            lim = max(float(np.nanmax(np.abs(v))), 1e-6)
+            ax.pcolormesh(xs, ys, v, cmap=cmap, vmin=-lim, vmax=lim, shading="auto")
+            if np.nanmin(v) < 0 < np.nanmax(v):
+                ax.contour(xs, ys, v, levels=[0.0], colors="k", linestyles="--", linewidths=1.2)
+            d = panel.get("delta")
+            if d is not None and math.isfinite(d) and np.nanmin(v) < d < np.nanmax(v):
+                ax.contour(xs, ys, v, levels=[d], colors="k", linestyles="-", linewidths=1.8)
+        elif panel.get("labels") is not None:
+            lab = panel["labels"]
+            fixed = slices.fixed_values(system, spec)
+            near = np.ones(len(lab.t), dtype=bool)
+            sb = system.state_bounds.numpy()
+            for name, value in fixed.items():
+                k = system.state_names.index(name)
+                near &= np.abs(lab.x[:, k] - value) <= 0.05 * (sb[k, 1] - sb[k, 0])
+            lim = max(float(np.abs(lab.v[near]).max()) if near.any() else 1.0, 1e-6)
+            ax.scatter(lab.x[near, i], lab.x[near, j], c=lab.v[near], cmap=cmap, vmin=-lim, vmax=lim, s=4)
+        if g is not None and np.nanmin(g) < 0 < np.nanmax(g):
+            ax.contour(xs, ys, g, levels=[0.0], colors="gold", linewidths=1.8)
+        ax.set_xlim(xs[0], xs[-1])
+        ax.set_ylim(ys[0], ys[-1])
+        ax.set_title(panel["title"], fontsize=10)
+        ax.set_xlabel(_label(system, xdim))
+    axes[0][0].set_ylabel(_label(system, ydim))
+    handles = [Line2D([], [], color="k", ls="--", label="learned (V = 0)"),
+               Line2D([], [], color="k", ls="-", lw=1.8, label="verified (V = delta)"),
+               Line2D([], [], color="gold", lw=1.8, label="ground truth")]
+    fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, out)

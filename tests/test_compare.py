@@ -56,3 +56,9 @@ def test_compare_end_to_end_on_the_smoke_profile(tmp_path):
     md = (b / "compare.md").read_text().splitlines()
     assert len(md) == 2 + 4 and md[0].startswith("| method | learned | recovered | K=12")
     assert json.loads((b / "compare.json").read_text()) == json.loads(json.dumps(table))
+    assert (b / "plots" / "compare_fig3.png").stat().st_size > 20_000  # Fig. 3: truth, data and the four methods
+    case = tmp_path / "all" / "drone2d" / "smoke"
+    case.mkdir(parents=True)
+    (case / "compare.json").write_text((b / "compare.json").read_text())
+    lines = compare.gather(tmp_path / "all", "smoke").splitlines()
+    assert len(lines) == 2 + 4 and "| drone2d | vanilla |" in lines[3] and "0.00 (MSE 7.81)" in lines[3]

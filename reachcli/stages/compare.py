@@ -25,6 +25,7 @@ from reachcli.checkpoint import load_checkpoint
 from reachcli.config import Config
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.files import atomic_buffer, write_bytes
+from reachcli.files import prepare as files_prepare
 from reachcli.load import load_value_function
 from reachcli.model import ModelConfig
 from reachcli.pipeline import output
@@ -32,6 +33,16 @@ from reachcli.stages import data, evaluate, training
 from reachcli.stages.common import build_system, resolve_device
 
 METHODS = ("proposed", "vanilla", "distillation", "neural_cbf")
+# the paper's Table II (recovered volume %, the CBF's learned volume; pubsub as shares of the true set) and hours
+PAPER = {
+    "drone2d": {"vanilla": "0.00 (MSE 7.81), 0.05 h", "distillation": "0.00 (MSE 0.41), 0.1 h",
+                "neural_cbf": "NA (31.28 learned at K = 12), 0.3 h", "proposed": "24.62 (56.51 at K = 12), 0.1 h"},
+    "quadrotor": {"vanilla": "71.26, 1.6 h", "distillation": "42.99, 2.5 h", "neural_cbf": "51.70 learned, 6.0 h",
+                  "proposed": "93.69, 3.0 h"},
+    "f1tenth": {"vanilla": "0.00, 2.0 h", "distillation": "0.00, 4.5 h", "neural_cbf": "167.14 learned, 20 h",
+                "proposed": "76.08, 5.0 h"},
+    "pubsub": {"vanilla": "38.21 of the true set (MSE 11.27), 1.3 h", "proposed": "97.14 (MSE 0.0062), 2.8 h"},
+}
 
 
 def budget(cfg: Config) -> int:
@@ -73,6 +84,13 @@ def _value_row(method: str, cfg: Config, model: Path, report: dict, seconds: flo
             "slice_recovered": first["recovered_volume"] if first else None, "model": str(model)}
 
 
+def _barrier(cfg: Config, system, device) -> cbf.BarrierNetwork:
+    """The CBF's network: the case's shape, output scale 1 (h is not a value in metres of l)."""
+    mc = cfg.model
+    return cbf.BarrierNetwork(system, ModelConfig(width=mc.width, hidden_layers=mc.hidden_layers, omega=mc.omega,
+                                                  output_scale=1.0, drop_inputs=list(mc.drop_inputs))).to(device)
+
+
 def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
     """Train the barrier on the case's labels (safe: full-horizon MPC labels above 0), then judge {h > 0}."""
     system = build_system(cfg)
@@ -84,9 +102,7 @@ def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
     if safe.shape[0] < 10:
         raise ReachError(f"{base / output('bootstrap')}: fewer than 10 full-horizon labels above 0 for the CBF")
     torch.manual_seed(cfg.seed)
-    mc = cfg.model
-    model = cbf.BarrierNetwork(system, ModelConfig(width=mc.width, hidden_layers=mc.hidden_layers, omega=mc.omega,
-                                                   output_scale=1.0, drop_inputs=list(mc.drop_inputs))).to(device)
+    model = _barrier(cfg, system, device)
     t0 = time.perf_counter()
     cbf.train_cbf(system, model, safe, budget(cfg), lr=cfg.compare.cbf_lr, batch=cfg.train.data_points,
                   generator=g, device=device, alpha=cfg.compare.cbf_alpha)
@@ -157,9 +173,32 @@ def compare(make_config: Callable[[list[str]], Config], base: str | Path, method
                                    device, g))
     table = {"system": cfg.system, "budget_steps": budget(cfg), "seed": cfg.seed,
              "slice": next(iter(cfg.verify.slices), None), "rows": rows}
+    if gt is not None and cfg.verify.slices:
+        table["figure"] = str(figure(cfg, base, table, gt, base / "plots" / "compare_fig3.png"))
     write_json(base / "compare.json", table)
     write_bytes(base / "compare.md", (format_table(table) + "\n").encode())
     return table
+
+
+def figure(cfg: Config, base: Path, table: dict, gt: Path, out: Path) -> Path:
+    """The paper's Fig. 3: the first slice of the config for the truth, the MPC data and every method."""
+    from reachcli import plots
+
+    system = build_system(cfg)
+    name, spec = next(iter(cfg.verify.slices.items()))
+    free = [s for s in system.state_names if s not in spec]
+    panels = [{"title": "ground truth", "vf": load_value_function(gt)},
+              {"title": "MPC data", "labels": read_labels(base / output("bootstrap"), system)}]
+    for r in table["rows"]:
+        if r["method"] == "neural_cbf":
+            model = _barrier(cfg, system, "cpu")
+            model.load_state_dict(torch.load(r["model"], map_location="cpu", weights_only=True)["model"])
+            panels.append({"title": "neural CBF (h = 0)", "vf": cbf.CBFValueFunction(model)})
+        else:
+            panels.append({"title": r["method"], "vf": load_value_function(r["model"]), "delta": r["delta"]})
+    files_prepare(out)
+    return plots.plot_panels(system, panels, out, free[0], free[1], spec, load_value_function(gt),
+                             title=f"{system.name}: slice {name}, t = 0")
 
 
 def _pct(v) -> str:
@@ -178,4 +217,23 @@ def format_table(table: dict) -> str:
                  *([f"{_pct(r['slice_learned'])} / {_pct(r['slice_recovered'])}"] if sl else []), mse,
                  _pct(r["rollout_failure_rate"]), f"{r['train_seconds']:.0f}"]
         lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def gather(root: str | Path, profile: str) -> str:
+    """Every case's ``compare.json`` under ``root/<case>/<profile>`` in one markdown table, the paper's beside."""
+    root = Path(root)
+    lines = ["| case | method | learned | recovered | MSE | own-controller failures | train s | the paper |",
+             "|---|---|---|---|---|---|---|---|"]
+    found = sorted(root.glob(f"*/{profile}/compare.json"))
+    if not found:
+        raise ReachError(f"{root}/*/{profile}/compare.json: none yet (run reach compare for a case first)")
+    for path in found:
+        table = read_json(path)
+        case = path.parent.parent.name
+        for r in table["rows"]:
+            mse = "-" if r["mse"] is None else f"{r['mse']:.4f}"
+            lines.append(f"| {case} | {r['method']} | {_pct(r['learned_volume'])} | {_pct(r['recovered_volume'])} | "
+                         f"{mse} | {_pct(r['rollout_failure_rate'])} | {r['train_seconds']:.0f} | "
+                         f"{PAPER.get(case, {}).get(r['method'], '')} |")
     return "\n".join(lines)
