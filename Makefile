@@ -7,7 +7,7 @@ VENV := .venv
 REACH := $(VENV)/bin/reach
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-fast lint drone2d drone2d-ablation quadrotor f1tenth pubsub dubins3d clean-artifacts help FORCE
+.PHONY: install test test-fast lint drone2d quadrotor f1tenth pubsub dubins3d clean-artifacts help FORCE
 .SECONDARY:
 
 help:
@@ -45,7 +45,6 @@ GT_CASES := drone2d pubsub dubins3d# cases with a ground truth (grid or decompos
 CONFIG_dubins3d := examples/dubins3d.yaml
 CONFIG_OF = $(or $(CONFIG_$(1)),pipelines/$(1).yaml)
 DIR = artifacts/$(1)/$(PROFILE)$(if $(SEED),-seed$(SEED))
-D2 := $(call DIR,drone2d)
 CASE = $(firstword $(subst /, ,$*))
 PD = $(word 2,$(subst /, ,$*))
 PROF = $(firstword $(subst -seed, ,$(PD)))
@@ -97,8 +96,8 @@ artifacts/%/plots/training.png: artifacts/%/verify.json $(CFG)/plot | $(STAMP)
 %-compare: $$(call DIR,%)/verify.json  # the paper's Table II for a case: make drone2d-compare
 	$(REACH) compare --config $(call CONFIG_OF,$*) --profile $(PROFILE) $(if $(SEED),--seed $(SEED))
 
-drone2d-ablation: $(D2)/boot.h5 $(D2)/groundtruth.h5
-	$(REACH) ablation --config pipelines/drone2d.yaml --profile $(PROFILE) $(if $(SEED),--seed $(SEED))
+%-ablation: $$(call DIR,%)/boot.h5  # the paper's Table III for a case: make drone2d-ablation, quadrotor-ablation
+	$(REACH) ablation --config $(call CONFIG_OF,$*) --profile $(PROFILE) $(if $(SEED),--seed $(SEED))
 
 # ---- F1TENTH: the pipeline, then the learned value as a safety filter ----------------------------
 F1 = $(call DIR,f1tenth)

@@ -334,7 +334,7 @@ def ablation_cmd(
     case.start("ablation", case.folder / "ablation")
     rows = abl.ablation(lambda extra: Case(system, config, profile, [*(set_ or []), *extra], seed, device).cfg,
                         case.folder, variant, log=lambda m: typer.echo(m, err=True))
-    typer.echo(abl.format_table(rows, next(iter(case.cfg.verify.slices), "slice")))
+    typer.echo(abl.format_table(rows, next(iter(case.cfg.verify.slices), "slice"), case.cfg.system))
 
 
 @app.command("compare")

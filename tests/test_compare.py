@@ -62,3 +62,18 @@ def test_compare_end_to_end_on_the_smoke_profile(tmp_path):
     (case / "compare.json").write_text((b / "compare.json").read_text())
     lines = compare.gather(tmp_path / "all", "smoke").splitlines()
     assert len(lines) == 2 + 4 and "| drone2d | vanilla |" in lines[3] and "0.00 (MSE 7.81)" in lines[3]
+
+
+@pytest.mark.slow
+def test_the_ablation_runs_for_a_case_without_a_ground_truth(tmp_path):
+    """Table III for the quadrotor (no grid in 13-D): the variants train and verify; MSE and FP stay empty."""
+    from reachcli.stages.ablation import ablation, format_table
+
+    path = PIPELINE.parent / "quadrotor.yaml"
+    rows = ablation(lambda more: load_config(path, "smoke", more), tmp_path, ["full", "no finetuning"],
+                             log=lambda m: None)
+    assert [r["variant"] for r in rows] == ["full", "no finetuning"]
+    assert all(r["mse"] is None and r["fp"] is None for r in rows)
+    assert not (tmp_path / "groundtruth.h5").exists()
+    text = format_table(rows, "fig4", "quadrotor")
+    assert "paper (quadrotor): full 93.69%" in text and text.count("\n") == 3

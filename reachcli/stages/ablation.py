@@ -1,7 +1,8 @@
 """The paper's Table III: the pipeline with one training stage left out, each variant trained and verified.
 
 A variant is a name and ``--set`` overrides. Every variant trains from the case's own ``boot.h5`` and is
-verified against its ``groundtruth.h5`` (both made first if missing). A variant's stage whose config
+verified against its ``groundtruth.h5`` where the case has one (both made first if missing; without a ground
+truth, as for the quadrotor and the car, the MSE and FP columns are empty). A variant's stage whose config
 sections and inputs are the full pipeline's is not retrained: its file is copied from the full
 variant (training is deterministic for a seed), e.g. "no finetuning" verifies the full curriculum.
 """
@@ -27,8 +28,13 @@ VARIANTS = {
     "no finetuning": ["finetune.steps=0"],
     "no time curriculum": ["curriculum.time_curriculum=false"],
 }
-PAPER = "paper (vertical drone): full 24.62%, no finetuning 24.37%, no pretraining 24.00%, no time curriculum " \
-        "23.50%; no refinement 20.04% (MSE 0.2285)"
+PAPER = {  # the paper's Table III (recovered volume); the drone's "no refinement" from its Sec. IV-A
+    "drone2d": "paper (vertical drone): full 24.62%, no finetuning 24.37%, no pretraining 24.00%, no time curriculum "
+               "23.50%; no refinement 20.04% (MSE 0.2285)",
+    "quadrotor": "paper (quadrotor): full 93.69%, no finetuning 93.18%, no pretraining 93.87%, no time curriculum "
+                 "0.00%",
+    "f1tenth": "paper (F1Tenth): full 76.08%, no finetuning 66.53%, no pretraining 65.61%, no time curriculum 0.00%",
+}
 
 
 def _reuse(cfg: Config, full_cfg: Config, d: Path, full: Path) -> None:
@@ -43,7 +49,7 @@ def _reuse(cfg: Config, full_cfg: Config, d: Path, full: Path) -> None:
                 shutil.copy2(metrics_path(src), metrics_path(dst))
 
 
-def _train_and_verify(cfg: Config, base: Path, d: Path, log) -> dict:
+def _train_and_verify(cfg: Config, base: Path, d: Path, gt: Path | None, log) -> dict:
     boot = base / output("bootstrap")
     init = None
     if cfg.pretrain.steps > 0:
@@ -61,7 +67,7 @@ def _train_and_verify(cfg: Config, base: Path, d: Path, log) -> dict:
     vj = d / output("verify")
     if vj.exists() and vj.stat().st_mtime > model.stat().st_mtime:  # a rerun verifies only what changed
         return evaluate.read_report(vj)
-    return evaluate.verify(cfg, model, vj, None, base / output("ground-truth"), log=log)
+    return evaluate.verify(cfg, model, vj, None, gt, log=log)
 
 
 def ablation(make_config: Callable[[list[str]], Config], base: str | Path, variants: list[str] | None = None,
@@ -77,8 +83,10 @@ def ablation(make_config: Callable[[list[str]], Config], base: str | Path, varia
     if not (base / output("bootstrap")).exists():
         data.gen_mpc(full_cfg, base / output("gen-mpc"))
         data.bootstrap(full_cfg, base / output("gen-mpc"), base / output("bootstrap"))
-    if not (base / output("ground-truth")).exists():
-        data.ground_truth(full_cfg, base / output("ground-truth"))
+    gt = base / output("ground-truth")
+    if not gt.exists() and data.has_ground_truth(full_cfg):
+        data.ground_truth(full_cfg, gt)
+    gt = gt if gt.exists() else None
     full = base / "ablation" / "full"
     rows = []
     for name in names:
@@ -88,25 +96,28 @@ def ablation(make_config: Callable[[list[str]], Config], base: str | Path, varia
         if name != "full":
             _reuse(cfg, full_cfg, d, full)
         t0 = time.perf_counter()
-        report = _train_and_verify(cfg, base, d, log)
+        report = _train_and_verify(cfg, base, d, gt, log)
         trained = sum(float(load_checkpoint(d / output(s)).get("seconds", 0.0))
                       for s in ("pretrain", "curriculum", "finetune") if (d / output(s)).exists())
         first_slice = next(iter(report["slices"].values()), {})
-        rows.append({"variant": name, "recovered": report["recovered_volume"], "mse": report["ground_truth"]["mse"],
-                     "fp": report["ground_truth"]["fp_rate"], "slice": first_slice.get("recovered_volume"),
+        truth = report.get("ground_truth") or {}
+        rows.append({"variant": name, "recovered": report["recovered_volume"], "mse": truth.get("mse"),
+                     "fp": truth.get("fp_rate"), "slice": first_slice.get("recovered_volume"),
                      "verified_set": report["verified_set"], "delta": report["delta"],
                      "seconds": trained + float(report["seconds"]), "this_run_s": time.perf_counter() - t0})
     write_json(base / "ablation" / "table.json", rows)
     return rows
 
 
-def format_table(rows: list[dict], slice_name: str = "slice") -> str:
+def format_table(rows: list[dict], slice_name: str = "slice", system: str = "drone2d") -> str:
     """The variants' recovered volume, first slice, MSE, FP rate, delta and time."""
     lines = [f"{'training configuration':<24} {'recovered %':>11} {slice_name + ' %':>9} {'MSE':>8} {'FP %':>6} "
              f"{'delta':>8} {'time s':>7}"]
     for r in rows:
         delta = r["verified_set"] if r["delta"] is None else f"{r['delta']:.4f}"
         sl = "-" if r["slice"] is None else f"{100 * r['slice']:.2f}"
-        lines.append(f"{r['variant']:<24} {100 * r['recovered']:>11.2f} {sl:>9} {r['mse']:>8.4f} {100 * r['fp']:>6.3f} "
-                     f"{delta:>8} {r['seconds']:>7.0f}")
-    return "\n".join(lines + [PAPER])
+        mse = "-" if r["mse"] is None else f"{r['mse']:.4f}"
+        fp = "-" if r["fp"] is None else f"{100 * r['fp']:.3f}"
+        lines.append(f"{r['variant']:<24} {100 * r['recovered']:>11.2f} {sl:>9} {mse:>8} {fp:>6} {delta:>8} "
+                     f"{r['seconds']:>7.0f}")
+    return "\n".join(lines + ([PAPER[system]] if system in PAPER else []))

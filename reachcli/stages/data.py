@@ -108,6 +108,15 @@ def bootstrap(config: Config, inp: str | Path, out: str | Path) -> Path:
     return write_labels(out, LabelSet(t=t, x=x, v=v, attrs=attrs))
 
 
+def has_ground_truth(config: Config) -> bool:
+    """Whether the config's system has a ground truth here: a grid up to 4 dimensions, or a decomposition."""
+    system = build_system(config)
+    method = config.ground_truth.method
+    if method == "decomposition" or (method == "auto" and system.decomposition() is not None):
+        return system.decomposition() is not None
+    return system.state_dim <= 4
+
+
 def ground_truth(config: Config, out: str | Path) -> Path:
     """Grid HJB-VI solution (up to 4 dimensions), or the exact solution by decomposition into 2-D pairs."""
     from reachcli import decomposition as dcp
