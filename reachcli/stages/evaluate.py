@@ -19,7 +19,7 @@ from reachcli.valuefn import ValueFunction
 from systems.base import System
 
 
-def _same_system(path, vf: ValueFunction, system: System, what: str) -> None:
+def same_system(path, vf: ValueFunction, system: System, what: str) -> None:
     if vf.system.name != system.name or list(vf.system.state_names) != list(system.state_names):
         raise ReachError(f"{path}: {what} of {vf.system.name!r}, not of the config's {system.name!r}")
 
@@ -35,10 +35,10 @@ def verify(config: Config, model_path: str | Path, out: str | Path, method: str 
     check_feasible(vc, method)
     files.prepare(out)
     vf = load_value_function(model_path, device=device)
-    _same_system(model_path, vf, system, "a value function")
+    same_system(model_path, vf, system, "a value function")
     truth = load_value_function(ground_truth_path) if ground_truth_path is not None else None
     if truth is not None:
-        _same_system(ground_truth_path, truth, system, "a ground truth")
+        same_system(ground_truth_path, truth, system, "a ground truth")
     g = rng.generator(device, rng.stream_seed(config.seed, 3000))
     start = time.perf_counter()
     res = (ver.scenario if method == "scenario" else ver.conformal)(system, vf, vc, g, device, log)
@@ -122,7 +122,7 @@ def plot(config: Config, model_path: str | Path, folder: str | Path, xdim: str |
         else:
             jobs = [("_".join(f"{k}{v:g}" if not isinstance(v, str) else f"{k}-{v}" for k, v in fixed.items()), fixed)]
     vf = load_value_function(model_path, device=device)
-    _same_system(model_path, vf, system, "a value function")
+    same_system(model_path, vf, system, "a value function")
     delta = read_report(verify_json)["delta"] if verify_json is not None else None
     truth = load_value_function(ground_truth_path) if ground_truth_path is not None else None
     lab = read_labels(labels_path, system) if labels_path is not None else None

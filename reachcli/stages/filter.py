@@ -25,7 +25,7 @@ from reachcli.load import load_value_function
 from reachcli.rollout import clip_to_box, step
 from reachcli.safety_filter import MPCFilter, SafetyFilter
 from reachcli.stages.common import build_system, resolve_device
-from reachcli.stages.evaluate import _same_system, read_report
+from reachcli.stages.evaluate import read_report, same_system
 from systems.base import System
 
 FILTERS = ("none", "switch", "blend", "mpc")
@@ -222,7 +222,7 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
     out = files.prepare(out)
     png = files.prepare(out.with_suffix(".png"))
     vf = load_value_function(checkpoint, device=device)
-    _same_system(checkpoint, vf, system, "a value function")
+    same_system(checkpoint, vf, system, "a value function")
     method = config.filter.integrator
     g = rng.generator(device, rng.stream_seed(config.seed, 4000))
     start = time.perf_counter()
