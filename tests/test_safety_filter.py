@@ -355,7 +355,11 @@ def test_the_stage_refuses_in_one_line(tmp_path):
         stage.run_filter(cfg, tmp_path / "missing.pt", tmp_path / "f.json")
     cfg = load_config(None, None, [], system="test_safety_filter:WallRacer")
     write_json(tmp_path / "verify.json", {"verified_set": "empty", "delta": None, "method": "scenario"})
-    with pytest.raises(ReachError, match="empty"):
+    said = []
+    assert stage._delta(tmp_path / "verify.json", stage.build_system(cfg), said.append) == (
+        0.0, "learned (the verified set is empty)")  # no verified set: the episodes start in the learned one, said
+    assert "start in the learned set" in said[0]
+    with pytest.raises(ReachError, match="missing.pt: no such checkpoint"):
         stage.run_filter(cfg, tmp_path / "missing.pt", tmp_path / "f.json", verify_json=tmp_path / "verify.json")
     with pytest.raises(ReachError, match="filters"):
         stage.run_filter(cfg, tmp_path / "missing.pt", tmp_path / "f.json", filters=("cbf",))

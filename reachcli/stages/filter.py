@@ -159,7 +159,9 @@ def start_states(system: System, vf, n: int, delta: float, generator: torch.Gene
     return torch.cat(found)[:n]
 
 
-def _delta(verify_json, system: System) -> tuple[float, str]:
+def _delta(verify_json, system: System, log=print) -> tuple[float, str]:
+    """The level the episodes start above: the verified set's, or the learned set's (V > 0) without a report or
+    when verification found no set (then ``start_set`` in the report says so)."""
     if verify_json is None:
         return 0.0, "learned"
     r = read_report(verify_json)
@@ -167,7 +169,8 @@ def _delta(verify_json, system: System) -> tuple[float, str]:
         raise ReachError(f"{verify_json}: a verify report of {r.get('system')!r}, not of {system.name!r}")
     kind = r["verified_set"]
     if kind == "empty":
-        raise ReachError(f"{verify_json}: the verified set is empty: no start states for the filter")
+        log(f"filter: {verify_json} verified no set: the episodes start in the learned set (V > 0) instead")
+        return 0.0, "learned (the verified set is empty)"
     if kind == "whole_box":
         return -math.inf, kind
     return float(r["delta"]), kind
@@ -218,7 +221,7 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
     if nominal is None:
         raise ReachError(f"system {system.name}: this system has no nominal controller for the filter "
                          "(System.nominal_controller)")
-    delta, verified_set = _delta(verify_json, system)
+    delta, verified_set = _delta(verify_json, system, log)
     out = files.prepare(out)
     png = files.prepare(out.with_suffix(".png"))
     vf = load_value_function(checkpoint, device=device)
