@@ -9,14 +9,13 @@ Sign convention: h > 0 is safe (``neural_clbf`` learns V = -h < 0 on the safe se
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 
 import torch
 from torch import nn
 
 from reachcli.config import ModelConfig
-from reachcli.model import SineLayer
+from reachcli.model import input_layout, sine_mlp, state_features
 from reachcli.valuefn import ValueFunction
 from systems.base import ControlAffineSystem, System
 
@@ -39,33 +38,12 @@ class BarrierNetwork(nn.Module):
         super().__init__()
         cfg = cfg or ModelConfig()
         self.system, self.cfg = system, cfg
-        sb = system.state_bounds
-        self.register_buffer("x_mid", ((sb[:, 0] + sb[:, 1]) / 2).float(), persistent=True)
-        self.register_buffer("x_half", ((sb[:, 1] - sb[:, 0]) / 2).float(), persistent=True)
-        unknown = [name for name in cfg.drop_inputs if name not in system.state_names]
-        if unknown:
-            raise ValueError(f"model.drop_inputs: {unknown} are not states of {system.name} {list(system.state_names)}")
-        seen = [i for i in range(system.state_dim) if system.state_names[i] not in cfg.drop_inputs]
-        self.angles = [i for i in system.angle_dims if i in seen]
-        self.plain = [i for i in seen if i not in self.angles]
-        n_in = len(self.plain) + 2 * len(self.angles)
-        layers: list[nn.Module] = [SineLayer(n_in, cfg.width, cfg.omega, first=True)]
-        layers += [SineLayer(cfg.width, cfg.width, cfg.omega, first=False) for _ in range(cfg.hidden_layers)]
-        last = nn.Linear(cfg.width, 1)
-        with torch.no_grad():
-            bound = math.sqrt(6.0 / cfg.width) / cfg.omega
-            last.weight.uniform_(-bound, bound)
-        self.net = nn.Sequential(*layers, last)
+        self.angles, self.plain = input_layout(self, system, cfg)
+        self.net = sine_mlp(len(self.plain) + 2 * len(self.angles), cfg)
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
         """[normalised plain states, sin and cos of the angles] (ValueNetwork.features without the time)."""
-        parts = []
-        if self.plain:
-            parts.append((x[..., self.plain] - self.x_mid[self.plain]) / self.x_half[self.plain])
-        if self.angles:
-            a = x[..., self.angles]
-            parts += [torch.sin(a), torch.cos(a)]
-        return torch.cat(parts, -1)
+        return torch.cat(state_features(self, x), -1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """h(x), ``[B]``."""

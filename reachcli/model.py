@@ -34,6 +34,42 @@ class SineLayer(nn.Module):
         return torch.sin(self.omega * self.linear(x))
 
 
+def input_layout(module: nn.Module, system: System, cfg: ModelConfig) -> tuple[list[int], list[int]]:
+    """Register the box's midpoint and half-width on ``module`` (the input scaling); the angle and plain state
+    indices the network sees (``cfg.drop_inputs`` left out)."""
+    sb = system.state_bounds
+    module.register_buffer("x_mid", ((sb[:, 0] + sb[:, 1]) / 2).float(), persistent=True)
+    module.register_buffer("x_half", ((sb[:, 1] - sb[:, 0]) / 2).float(), persistent=True)
+    unknown = [name for name in cfg.drop_inputs if name not in system.state_names]
+    if unknown:
+        raise ValueError(f"model.drop_inputs: {unknown} are not states of {system.name} {list(system.state_names)}")
+    seen = [i for i in range(system.state_dim) if system.state_names[i] not in cfg.drop_inputs]
+    angles = [i for i in system.angle_dims if i in seen]
+    return angles, [i for i in seen if i not in angles]
+
+
+def state_features(module: nn.Module, x: torch.Tensor) -> list[torch.Tensor]:
+    """[plain states normalised to [-1, 1] by the box, sin and cos of the angles] of ``x``."""
+    parts = []
+    if module.plain:
+        parts.append((x[..., module.plain] - module.x_mid[module.plain]) / module.x_half[module.plain])
+    if module.angles:
+        a = x[..., module.angles]
+        parts += [torch.sin(a), torch.cos(a)]
+    return parts
+
+
+def sine_mlp(n_in: int, cfg: ModelConfig) -> nn.Sequential:
+    """in -> width sine layer, ``hidden_layers`` width -> width sine layers, a linear output (SIREN init)."""
+    layers: list[nn.Module] = [SineLayer(n_in, cfg.width, cfg.omega, first=True)]
+    layers += [SineLayer(cfg.width, cfg.width, cfg.omega, first=False) for _ in range(cfg.hidden_layers)]
+    last = nn.Linear(cfg.width, 1)
+    with torch.no_grad():
+        bound = math.sqrt(6.0 / cfg.width) / cfg.omega
+        last.weight.uniform_(-bound, bound)
+    return nn.Sequential(*layers, last)
+
+
 class ValueNetwork(nn.Module):
     """V_theta(t, x) for a system, with inputs normalised from its box."""
 
@@ -41,35 +77,13 @@ class ValueNetwork(nn.Module):
         super().__init__()
         self.system = system
         self.cfg = cfg
-        n = system.state_dim
-        sb = system.state_bounds
-        self.register_buffer("x_mid", ((sb[:, 0] + sb[:, 1]) / 2).float(), persistent=True)
-        self.register_buffer("x_half", ((sb[:, 1] - sb[:, 0]) / 2).float(), persistent=True)
-        unknown = [name for name in cfg.drop_inputs if name not in system.state_names]
-        if unknown:
-            raise ValueError(f"model.drop_inputs: {unknown} are not states of {system.name} {list(system.state_names)}")
-        seen = [i for i in range(n) if system.state_names[i] not in cfg.drop_inputs]
-        self.angles = [i for i in system.angle_dims if i in seen]
-        self.plain = [i for i in seen if i not in self.angles]
-        n_in = 1 + len(self.plain) + 2 * len(self.angles)
-        layers: list[nn.Module] = [SineLayer(n_in, cfg.width, cfg.omega, first=True)]
-        layers += [SineLayer(cfg.width, cfg.width, cfg.omega, first=False) for _ in range(cfg.hidden_layers)]
-        last = nn.Linear(cfg.width, 1)
-        with torch.no_grad():
-            bound = math.sqrt(6.0 / cfg.width) / cfg.omega
-            last.weight.uniform_(-bound, bound)
-        self.net = nn.Sequential(*layers, last)
+        self.angles, self.plain = input_layout(self, system, cfg)
+        self.net = sine_mlp(1 + len(self.plain) + 2 * len(self.angles), cfg)
         self.horizon = float(system.horizon)
 
     def features(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """[time-to-go, normalised plain states, sin and cos of the angles]."""
-        parts = [(self.horizon - t).unsqueeze(-1)]
-        if self.plain:
-            parts.append((x[..., self.plain] - self.x_mid[self.plain]) / self.x_half[self.plain])
-        if self.angles:
-            a = x[..., self.angles]
-            parts += [torch.sin(a), torch.cos(a)]
-        return torch.cat(parts, -1)
+        return torch.cat([(self.horizon - t).unsqueeze(-1), *state_features(self, x)], -1)
 
     def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """V_theta(t, x) = l(x) + (T - t) s NN: exactly l at t = T."""
