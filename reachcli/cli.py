@@ -35,6 +35,8 @@ FLAGS = {"shard": "--shard", "from_time": "--from-time", "to_time": "--to-time",
          "filters": "--filters", "episodes": "--episodes",
          "methods": "--method"}
 
+SHARED_STAGES = ("pretrain", "curriculum", "finetune", "verify")  # the stages that share their work under torchrun
+
 SystemOpt = Annotated[str | None, typer.Option("--system", help="System name, or package.module:ClassName.")]
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="Pipeline YAML (default pipelines/<system>.yaml).")]
 ProfileOpt = Annotated[str | None, typer.Option("--profile", help="Profile of the pipeline file: paper, cpu, smoke.")]
@@ -63,9 +65,14 @@ class Case:
     def start(self, stage: str, out: Path | str) -> None:
         """The first line of a stage's output: what runs, with which profile, where it writes (after the config and
         the system passed their checks, so that a bad one is the only line)."""
+        from reachcli import distributed
         from reachcli.stages.common import build_system
 
+        if stage not in SHARED_STAGES:
+            distributed.refuse(stage)
         build_system(self.cfg)
+        if not _main_rank():
+            return
         if self.source is None:
             where = f"the defaults of {self.cfg.system} (no pipeline file)"
         elif self.profile is None:
@@ -81,8 +88,14 @@ class Case:
         return given if given is not None else self.folder / output(stage)
 
 
+def _main_rank() -> bool:
+    """Outside torchrun, or its rank 0: the one that prints what a stage wrote."""
+    return os.environ.get("RANK", "0") in ("", "0")
+
+
 def _done(path: Path, summary: str) -> None:
-    typer.echo(f"wrote {path}: {summary}")
+    if _main_rank():
+        typer.echo(f"wrote {path}: {summary}")
 
 
 def _ckpt_summary(path: Path) -> str:
@@ -466,7 +479,8 @@ def _say_interrupted(signum: int, kept: str | None) -> None:
 
     name = signal.Signals(signum).name
     kept = kept or "nothing was written (outputs are written whole or not at all)"
-    typer.echo(f"reach: interrupted by {name}; {kept}", err=True)
+    if _main_rank():
+        typer.echo(f"reach: interrupted by {name}; {kept}", err=True)
     sys.exit(128 + signum)
 
 

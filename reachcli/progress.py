@@ -34,7 +34,9 @@ def log_every() -> float:
 
 
 def note(message: str) -> None:
-    """One line on stderr, above a live bar when there is one."""
+    """One line on stderr, above a live bar when there is one (rank 0's only, under torchrun)."""
+    if os.environ.get("RANK", "0") not in ("", "0"):
+        return
     if enabled():
         console.print(message, highlight=False, markup=False)
     else:
@@ -46,8 +48,8 @@ def _stats(stats: dict) -> str:
 
 
 class _Bar:
-    def __init__(self, description: str, total: float, progress: Progress | None, task) -> None:
-        self.description, self.total = description, total
+    def __init__(self, description: str, total: float, progress: Progress | None, task, silent: bool = False) -> None:
+        self.description, self.total, self.silent = description, total, silent
         self.progress, self.task = progress, task
         self.start = self.last = time.monotonic()
 
@@ -56,7 +58,7 @@ class _Bar:
             self.progress.update(self.task, completed=completed, stats=_stats(stats))
             return
         now = time.monotonic()
-        if quiet() or now - self.last < log_every():
+        if self.silent or quiet() or now - self.last < log_every():
             return
         self.last = now
         pct = 100.0 * completed / self.total if self.total else 100.0
@@ -65,8 +67,12 @@ class _Bar:
 
 
 @contextlib.contextmanager
-def bar(description: str, total: float) -> Iterator[_Bar]:
-    """A progress bar with a stats column that wraps below it on a narrow terminal; lines in a log."""
+def bar(description: str, total: float, show: bool = True) -> Iterator[_Bar]:
+    """A progress bar with a stats column that wraps below it on a narrow terminal; lines in a log (none where
+    ``show`` is false: the ranks other than 0 of a data-parallel run)."""
+    if not show:
+        yield _Bar(description, total, None, None, silent=True)
+        return
     if not enabled():
         yield _Bar(description, total, None, None)
         return

@@ -65,6 +65,11 @@ def immediate() -> Iterator[None]:
         _depth[0] = saved
 
 
+def held() -> int | None:
+    """The held signal, if one came (kept held: ranks of a data-parallel run agree before they stop)."""
+    return _held[-1] if _held else None
+
+
 def take() -> int | None:
     """The held signal, if one came (and forget it)."""
     return _held.pop() if _held else None

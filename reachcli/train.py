@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import signal
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from reachcli import files, losses, signals
+from reachcli import distributed, files, losses, signals
 from reachcli.artifacts import LabelSet
 from reachcli.checkpoint import TrainState, save_checkpoint
 from reachcli.config import Config
@@ -130,11 +131,24 @@ class StepResult:
     data: float
     lam: float
     fp: float = 0.0
+    stop: int = 0  # under torchrun: a signal held by some rank before this step's all-reduce (its number)
+
+
+def _pieces(arrays: tuple[torch.Tensor, ...], k: int) -> list[tuple[float, tuple[torch.Tensor, ...]]]:
+    """This rank's micro-batches of a global batch, each with its share of the whole (weights sum to 1 over
+    all ranks, so the summed gradients are those of the global mean loss)."""
+    n = int(arrays[0].shape[0])
+    return [(float(sl.stop - sl.start) / n, tuple(a[sl] for a in arrays))
+            for sl in distributed.share(n, k) if sl.stop > sl.start]
 
 
 def train_step(model: ValueNetwork, opt: torch.optim.Optimizer, config: Config, state: TrainState,
                labels: Labels | None, t_lo: float, g: torch.Generator) -> StepResult:
-    """One step of Alg. 2 (pretrain: data only; curriculum/finetune: PDE + lambda data, lambda updated)."""
+    """One step of Alg. 2 (pretrain: data only; curriculum/finetune: PDE + lambda data, lambda updated).
+
+    The global batch is drawn whole on every rank; each rank computes the gradients of its slices, and
+    one all-reduce sums the PDE and data gradients (separately: lambda's rule needs both) and the losses.
+    """
     system = model.system
     tc = config.train
     device = model.x_mid.device
@@ -150,30 +164,32 @@ def train_step(model: ValueNetwork, opt: torch.optim.Optimizer, config: Config, 
     pde_pts = sample_pde(system, n_pde, t_lo, tc.time_margin, g, device) if use_pde else None
     g_pde = [torch.zeros_like(p) for p in params]
     g_data = [torch.zeros_like(p) for p in params]
-    totals = {"pde": 0.0, "data": 0.0, "fp": 0.0}
-    for c in range(k):
-        if pde_pts is not None:
-            t_p, x_p = (a.chunk(k)[c] for a in pde_pts)
-            v, dvdt, dvdx = model.value_and_grads(t_p, x_p)
-            lp = losses.pde_loss(losses.pde_residual(system, x_p, v, dvdt, dvdx)) / k
-            for acc, gr in zip(g_pde, torch.autograd.grad(lp, params, allow_unused=True), strict=True):
-                if gr is not None:
-                    acc.add_(gr)
-            totals["pde"] += float(lp.detach())
-        if batch is not None:
-            t_d, x_d, y_d = (a.chunk(k)[c] for a in batch)
-            v_d = model(t_d, x_d)
-            if phase == "finetune":
-                ld = losses.finetune_loss(system, v_d, y_d, config.finetune.lambda_fp, tc.loss) / k
-                totals["fp"] += float(system.false_positive(v_d, y_d).float().mean()) / k
-            else:
-                ld = losses.data_loss(v_d, y_d, tc.loss) / k
-            for acc, gr in zip(g_data, torch.autograd.grad(ld, params, allow_unused=True), strict=True):
-                if gr is not None:
-                    acc.add_(gr)
-            totals["data"] += float(ld.detach())
+    totals = torch.zeros(4, dtype=torch.float64, device=device)  # pde, data, fp, a held signal
+    for w, (t_p, x_p) in _pieces(pde_pts, k) if pde_pts is not None else []:
+        v, dvdt, dvdx = model.value_and_grads(t_p, x_p)
+        lp = losses.pde_loss(losses.pde_residual(system, x_p, v, dvdt, dvdx)) * w
+        for acc, gr in zip(g_pde, torch.autograd.grad(lp, params, allow_unused=True), strict=True):
+            if gr is not None:
+                acc.add_(gr)
+        totals[0] += lp.detach()
+    for w, (t_d, x_d, y_d) in _pieces(batch, k) if batch is not None else []:
+        v_d = model(t_d, x_d)
+        if phase == "finetune":
+            ld = losses.finetune_loss(system, v_d, y_d, config.finetune.lambda_fp, tc.loss) * w
+            totals[2] += system.false_positive(v_d, y_d).double().mean() * w
+        else:
+            ld = losses.data_loss(v_d, y_d, tc.loss) * w
+        for acc, gr in zip(g_data, torch.autograd.grad(ld, params, allow_unused=True), strict=True):
+            if gr is not None:
+                acc.add_(gr)
+        totals[1] += ld.detach()
+    if distributed.active():
+        totals[3] = float(signals.held() or 0)
+        *reduced, totals = distributed.all_reduce_sum([*g_pde, *g_data, totals])
+        g_pde, g_data = reduced[:len(params)], reduced[len(params):]
+    pde, data, fp, stop = (float(v) for v in totals.cpu())
     rule = config.finetune if phase == "finetune" else config.curriculum  # each phase's lambda keys
-    if use_pde and batch is not None and state.step % rule.lambda_every == 0 and totals["data"] > 1e-8:
+    if use_pde and batch is not None and state.step % rule.lambda_every == 0 and data > 1e-8:
         mean_pde = float(torch.cat([a.abs().reshape(-1) for a in g_pde]).mean())
         mean_data = float(torch.cat([a.abs().reshape(-1) for a in g_data]).mean())
         state.lam = losses.update_lambda(state.lam, mean_pde, mean_data, rule.importance, rule.lambda_cap,
@@ -183,8 +199,7 @@ def train_step(model: ValueNetwork, opt: torch.optim.Optimizer, config: Config, 
         p.grad = a + lam * b if use_pde else b
     opt.step()
     opt.zero_grad(set_to_none=True)
-    loss = totals["pde"] + lam * totals["data"]
-    return StepResult(loss=loss, pde=totals["pde"], data=totals["data"], lam=state.lam, fp=totals["fp"])
+    return StepResult(loss=pde + lam * data, pde=pde, data=data, lam=state.lam, fp=fp, stop=int(stop))
 
 
 class MetricsLog:
@@ -192,6 +207,8 @@ class MetricsLog:
 
     def __init__(self, path: Path, phase: str, resume_step: int) -> None:
         self.path = path
+        if not distributed.is_main():  # rank 0 keeps the log of a data-parallel run
+            return
         kept = []
         if path.exists():
             for line in path.read_text().splitlines():
@@ -204,7 +221,8 @@ class MetricsLog:
         files.write_text(path, "".join(ln + "\n" for ln in kept))
 
     def write(self, **rec) -> None:
-        files.append_line(self.path, json.dumps(rec))
+        if distributed.is_main():
+            files.append_line(self.path, json.dumps(rec))
 
 
 @contextlib.contextmanager
@@ -248,10 +266,12 @@ def run_phase(
     saved = [first]
 
     def checkpoint() -> None:
-        save_checkpoint(partial, model, opt, sched, state, gen, config, system, digest)
+        if distributed.is_main():
+            save_checkpoint(partial, model, opt, sched, state, gen, config, system, digest)
         saved[0] = state.step
 
-    with bar(state.phase, end_step) as pb, signals.deferred():
+    distributed.broadcast_parameters(model)
+    with bar(state.phase, end_step, show=distributed.is_main()) as pb, signals.deferred():
         while state.step < end_step:
             t_lo = window_start(config, state.phase, state.step, big_t)
             res = train_step(model, opt, config, state, labels, t_lo, gen)
@@ -277,7 +297,7 @@ def run_phase(
             done = state.step - first
             state.seconds = base_seconds + time.perf_counter() - start
             rate = done / max(time.perf_counter() - start, 1e-9)
-            if state.step % tc.log_every == 0 or state.step == end_step or refined:
+            if distributed.is_main() and (state.step % tc.log_every == 0 or state.step == end_step or refined):
                 extra = {}
                 if model.x_mid.device.type == "cuda":
                     extra["gpu_mib"] = torch.cuda.max_memory_allocated(model.x_mid.device) / 2**20
@@ -286,12 +306,15 @@ def run_phase(
                               steps_per_s=rate, refinements=state.refinements, **extra)
                 pb.update(state.step, loss=f"{res.loss:.4g}", pde=f"{res.pde:.3g}", data=f"{res.data:.3g}",
                           lam=f"{res.lam:.3g}", t=f"{t_now:.3f}", steps_s=f"{rate:.1f}")
-            sig = signals.take()
+            if distributed.active():  # every rank stops after the step in which some rank held a signal
+                sig = (signals.take() or int(signal.SIGTERM)) if res.stop else None
+            else:
+                sig = signals.take()
             if state.step % tc.checkpoint_every == 0 or refined or state.step == end_step or sig:
                 checkpoint()
             if sig:
                 raise signals.Interrupted(sig, f"kept {partial} at {state.phase} step {state.step} of {end_step}; "
                                                "the same command resumes from it")
-    if first >= end_step:  # nothing to do (zero steps): the output is the input's state
+    if first >= end_step and distributed.is_main():  # nothing to do (zero steps): the output is the input's state
         save_checkpoint(partial, model, opt, sched, state, gen, config, system, digest)
     return state, labels

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from reachcli import memory
+from reachcli import distributed, memory
 from reachcli.artifacts import concat_padded
 from reachcli.config import MPCConfig
 from reachcli.errors import ArgumentError, ReachError
@@ -335,3 +335,18 @@ def generate(
     result["batch_horizons"] = np.asarray(horizons, dtype=np.float64)
     result["seconds"] = np.float64(time.perf_counter() - start)
     return result
+
+
+def generate_shared(system: System, cfg: MPCConfig, seed: int, device, **kwargs) -> dict[str, np.ndarray]:
+    """:func:`generate` with the batches split over the ranks of a torchrun job and gathered in batch order:
+    every rank gets the arrays one process makes (each batch has its own stream)."""
+    k, r = distributed.world(), distributed.rank()
+    if k == 1:
+        return generate(system, cfg, seed, device, **kwargs)
+    nb = num_batches(cfg)
+    mine = generate(system, cfg, seed, device, batches=range(r * nb // k, (r + 1) * nb // k), **kwargs)
+    parts = distributed.gather_objects(mine)
+    out = {key: concat_padded([p[key] for p in parts])
+           for key in ("t", "x", "v", "traj_x", "traj_u", "traj_t0", "batch_horizons")}
+    out["seconds"] = np.float64(max(float(p["seconds"]) for p in parts))
+    return out

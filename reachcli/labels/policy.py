@@ -12,6 +12,7 @@ import time
 import numpy as np
 import torch
 
+from reachcli import distributed
 from reachcli.artifacts import LabelSet, provenance, system_attrs
 from reachcli.config import Config
 from reachcli.errors import ReachError
@@ -24,10 +25,11 @@ from systems.base import System
 
 def refinement_labels(config: Config, system: System, vf, t_switch: float, index: int, device,
                       parents: list) -> LabelSet:
-    """MPC labels over [t_switch - H_R, T] guided by a learned V, bootstrapped (refinement ``index``)."""
+    """MPC labels over [t_switch - H_R, T] guided by a learned V, bootstrapped (refinement ``index``); under
+    torchrun the MPC batches are split over the ranks and gathered."""
     big_t = float(system.horizon)
     horizon = min((big_t - t_switch) + config.curriculum.refine_every, big_t)
-    res = mpc.generate(system, config.mpc, stream_seed(config.seed, 1000 + index), device, value_fn=vf,
+    res = mpc.generate_shared(system, config.mpc, stream_seed(config.seed, 1000 + index), device, value_fn=vf,
                        t_switch=t_switch, horizon=horizon)
     t, x, v = bootstrap_labels(system, res["traj_x"], res["traj_t0"], config.mpc.dt,
                                config.bootstrap.keep_initial, config.bootstrap.box_margin)
@@ -59,7 +61,8 @@ def policy_labels(config: Config, system: System, vf, index: int, device, parent
     """Finetune labels (spec 4): costs of rolling out the learned safe policy, bootstrapped and thinned.
 
     The first half of the batches (and the first) start at t = 0 and roll out over exactly [0, T]
-    (``finetune.dt`` divides T); the others start at a random multiple of dt up to (1 + margin) T.
+    (``finetune.dt`` divides T); the others start at a random multiple of dt up to (1 + margin) T. Under
+    torchrun the batches are split over the ranks and gathered.
     """
     fc = config.finetune
     big_t = float(system.horizon)
@@ -69,7 +72,8 @@ def policy_labels(config: Config, system: System, vf, index: int, device, parent
     seed = stream_seed(config.seed, 2000 + index)
     ts, xs, vs = [], [], []
     start = time.perf_counter()
-    for b in range(nb):
+    k_ranks, r = distributed.world(), distributed.rank()
+    for b in range(r * nb // k_ranks, (r + 1) * nb // k_ranks):  # this rank's batches (all in one process)
         g = batch_generator(seed, b, device)
         size = min(fc.batch_size, fc.num_states - b * fc.batch_size)
         x0 = system.sample_states(size, g, device=device)
@@ -89,8 +93,13 @@ def policy_labels(config: Config, system: System, vf, index: int, device, parent
         ts.append(t[keep])
         xs.append(x[keep])
         vs.append(v[keep])
+    seconds = time.perf_counter() - start
+    if k_ranks > 1:
+        parts = distributed.gather_objects((ts, xs, vs, seconds))
+        ts, xs, vs = ([a for p in parts for a in p[i]] for i in range(3))
+        seconds = max(p[3] for p in parts)
     attrs = {**provenance(config, "policy-labels", parents), **system_attrs(system), "dt": fc.dt,
-             "num_states": fc.num_states, "relabel": int(index), "seconds": time.perf_counter() - start, "shard": ""}
+             "num_states": fc.num_states, "relabel": int(index), "seconds": seconds, "shard": ""}
     return LabelSet(t=np.concatenate(ts), x=np.concatenate(xs), v=np.concatenate(vs), attrs=attrs)
 
 

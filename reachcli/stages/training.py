@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 from reachcli import checkpoint as ckpt
-from reachcli import files, rng, train
+from reachcli import distributed, files, rng, train
 from reachcli.artifacts import read_labels, write_labels
 from reachcli.checkpoint import TrainState
 from reachcli.config import Config
@@ -29,9 +29,11 @@ from reachcli.valuefn import NetworkValueFunction
 
 def _setup(config: Config, out: str | Path, phase: str, lr: float):
     """System, device, the config's network, Adam, the phase's generator and its interrupted run (or None)."""
-    system, device = build_system(config), resolve_device(config.device)
+    system, device = build_system(config), distributed.setup(resolve_device(config.device))
     files.prepare(out)
-    files.remove_stale(ckpt.partial_path(out))
+    if distributed.is_main():
+        files.remove_stale(ckpt.partial_path(out))
+    distributed.barrier()
     torch.manual_seed(config.seed)
     model = build_model(system, config.model, device)
     opt = train.make_optimizer(model, lr)
@@ -53,14 +55,29 @@ def _metrics(out: Path, phase: str, step: int) -> Iterator[train.MetricsLog]:
     try:
         yield log
     except BaseException:
-        if not ckpt.partial_path(out).exists() and not out.exists():
+        if distributed.is_main() and not ckpt.partial_path(out).exists() and not out.exists():
             log.path.unlink(missing_ok=True)
         raise
 
 
 def _finish(out: Path) -> Path:
-    ckpt.partial_path(out).replace(out)
+    """The finished phase's checkpoint under its name (rank 0 renames; every rank returns once it is there)."""
+    if distributed.is_main():
+        ckpt.partial_path(out).replace(out)
+    distributed.barrier()
     return out
+
+
+def _write_shared(path: Path, make) -> None:
+    """``make()`` on every rank (it may share its work over them), written by rank 0; every rank returns once
+    the file is there. Whether it exists already is decided before anyone writes."""
+    need = not path.exists()
+    distributed.barrier()
+    if need:
+        labels = make()
+        if distributed.is_main():
+            write_labels(path, labels)
+    distributed.barrier()
 
 
 def pretrain(config: Config, inp: str | Path, out: str | Path) -> Path:
@@ -130,8 +147,11 @@ def curriculum(config: Config, inp: str | Path | None, init: str | Path | None, 
     def refine_hook(t_now: float, st: TrainState) -> train.Labels:
         st.refinements += 1
         path = out.with_name(f"{out.stem}.refine-{st.refinements}.h5")
-        write_labels(path, policy.refinement_labels(config, system, NetworkValueFunction(model), t_now,
-                                                    st.refinements, device, [str(ckpt.partial_path(out))]))
+        labels = policy.refinement_labels(config, system, NetworkValueFunction(model), t_now, st.refinements,
+                                          device, [str(ckpt.partial_path(out))])  # shared over the ranks
+        if distributed.is_main():
+            write_labels(path, labels)
+        distributed.barrier()
         st.labels_path = str(path)
         return _labels(path, system, device)
 
@@ -181,18 +201,18 @@ def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
         index = st.step // fc.relabel_every
         path = out.with_name(f"{out.stem}.labels-{index}.h5")
         vf = NetworkValueFunction(model)
-        if not path.exists():
-            write_labels(path, policy.policy_labels(config, system, vf, index, device, [str(init)]))
+        _write_shared(path, lambda: policy.policy_labels(config, system, vf, index, device, [str(init)]))
         st.labels_path = str(path)
         labels = _labels(path, system, device)
         if fc.failure_fraction <= 0.0:
             return labels
         pool = out.with_name(f"{out.stem}.failures-{index}.h5")
-        if not pool.exists():  # the network now is the one that drew these labels (also on a resume)
+        if distributed.is_main() and not pool.exists():  # the network now drew these labels (also on a resume)
             previous = out.with_name(f"{out.stem}.failures-{index - 1}.h5") if index else None
             old = read_labels(previous, system) if previous is not None else None
             parents = [str(path)] + ([str(previous)] if previous is not None else [])
             write_labels(pool, policy.failure_pool(config, system, vf, read_labels(path, system), old, parents))
+        distributed.barrier()
         return train.MixedLabels(labels, _labels(pool, system, device), fc.failure_fraction)
 
     labels = relabel(state)
