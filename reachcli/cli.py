@@ -250,8 +250,9 @@ def verify_cmd(
     case.start("verify", path)
     r = stages.verify(case.cfg, case.path("finetune", checkpoint), path, None, ground_truth,
                       log=lambda m: typer.echo(m, err=True))
-    typer.echo(format_report(r))
-    if r["verified_set"] == "empty" and case.profile == "smoke":
+    if _main_rank():
+        typer.echo(format_report(r))
+    if r["verified_set"] == "empty" and case.profile == "smoke" and _main_rank():
         typer.echo("  (an empty verified set is expected at smoke size: the smoke profile trains for seconds to test "
                    "that the chain runs; --profile cpu trains a real one)")
     _done(path, f"verified set {r['verified_set']}, delta {r['delta']}, recovered volume "

@@ -20,8 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from reachcli import slices
+from reachcli import distributed, slices
 from reachcli.config import VerifyConfig, scenario_count
+from reachcli.rng import batch_generator, stream_seed
 from reachcli.rollout import rollout_costs
 from systems.base import System
 
@@ -96,22 +97,70 @@ def _unbounded(system: System, level: float) -> bool:
     return math.isinf(level) and system.in_set(torch.tensor(0.0), level).item()
 
 
+# ---- random streams per chunk, and the share of each rank ----------------------------------------
+class Streams:
+    """One random stream per (purpose, chunk) from one seed: a chunk's draws do not depend on which rank of a
+    torchrun job, or which process, makes them, so a sharded verification repeats a single process's."""
+
+    def __init__(self, seed: int, device) -> None:
+        self.seed, self.device = int(seed), torch.device(device)
+
+    def chunk(self, key: int, i: int) -> torch.Generator:
+        return batch_generator(stream_seed(self.seed, key), i, self.device)
+
+
+def as_streams(g, device) -> Streams:
+    """A :class:`Streams` (a torch generator gives its seed)."""
+    return g if isinstance(g, Streams) else Streams(g.initial_seed(), device)
+
+
+def _mine(count: int) -> range:
+    """This rank's contiguous share of ``count`` chunks (all of them in one process)."""
+    k, r = distributed.world(), distributed.rank()
+    return range(r * count // k, (r + 1) * count // k)
+
+
+def _gathered(pieces: list[torch.Tensor], device) -> list[torch.Tensor]:
+    """Every rank's pieces, in rank (so chunk) order, on every rank."""
+    if not distributed.active():
+        return pieces
+    parts = distributed.gather_objects([p.cpu() for p in pieces])
+    return [p.to(device) for part in parts for p in part]
+
+
 # ---- rollouts and sampling ------------------------------------------------------------------------
 def violations(system: System, vf, x: torch.Tensor, cfg: VerifyConfig) -> torch.Tensor:
-    """Which states' safe-policy rollouts over [0, T] fail (non-finite rollouts included)."""
-    return system.is_violation(rollout_costs(system, vf, x, cfg.dt, cfg.chunk, cfg.integrator))
+    """Which states' safe-policy rollouts over [0, T] fail (non-finite rollouts included). Under torchrun each
+    rank rolls out whole chunks of ``verify.chunk`` states (the batches one process makes) and they are gathered."""
+    nc = -(-x.shape[0] // cfg.chunk)
+    mine = [system.is_violation(rollout_costs(system, vf, x[i * cfg.chunk:(i + 1) * cfg.chunk], cfg.dt, cfg.chunk,
+                                              cfg.integrator)) for i in _mine(nc)]
+    out = _gathered(mine, x.device)
+    return torch.cat(out) if out else torch.zeros(0, dtype=torch.bool, device=x.device)
 
 
-def sample_in_set(system: System, vf, level: float, n: int, cfg: VerifyConfig, g: torch.Generator, device):
-    """``(states, drawn)``: n states uniform in {V in_set level} by rejection (None when max_candidates
-    draws do not yield n)."""
-    got, drawn, count = [], 0, 0
-    while count < n and drawn < cfg.max_candidates:
-        x = system.sample_states(cfg.candidate_batch, g, device=device, verify=True)
-        drawn += cfg.candidate_batch
-        keep = x[system.in_set(vf.value(torch.zeros(x.shape[0], device=device), x), level)]
-        got.append(keep)
-        count += keep.shape[0]
+def sample_in_set(system: System, vf, level: float, n: int, cfg: VerifyConfig, g, device, key: int = 0):
+    """``(states, drawn)``: n states uniform in {V in_set level} by rejection, candidate batch i from its own
+    stream (None when max_candidates draws do not yield n). Under torchrun the ranks draw batches side by side
+    and the first n accepted in batch order are kept: the states one process keeps."""
+    streams = as_streams(g, device)
+    k, r = distributed.world(), distributed.rank()
+    max_b = -(-cfg.max_candidates // cfg.candidate_batch)
+    got: list[torch.Tensor] = []
+    count, b = 0, 0
+    while count < n and b < max_b:
+        wave_end = min(b + k, max_b)  # batches b .. wave_end - 1, one per rank
+        mine = []
+        if b + r < wave_end:
+            x = system.sample_states(cfg.candidate_batch, streams.chunk(key, b + r), device=device, verify=True)
+            mine.append(x[system.in_set(vf.value(torch.zeros(x.shape[0], device=device), x), level)])
+        for keep in _gathered(mine, device):
+            b += 1
+            got.append(keep)
+            count += keep.shape[0]
+            if count >= n:
+                break
+    drawn = b * cfg.candidate_batch
     if count < n:
         return None, drawn
     return torch.cat(got)[:n], drawn
@@ -170,7 +219,7 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
     rounds, curve, empty = [], None, False
     for r in range(cfg.rounds):
         t0 = time.perf_counter()
-        x, drawn = sample_in_set(system, vf, level, n, cfg, g, device)
+        x, drawn = sample_in_set(system, vf, level, n, cfg, g, device, key=100 + r)
         whole = _unbounded(system, level)
         where = "the whole box" if whole else f"delta {level:.4g}"
         if x is None:
@@ -203,7 +252,7 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
     recheck = None
     if cfg.recheck and not empty:
         t0 = time.perf_counter()
-        x, drawn = sample_in_set(system, vf, level, n, cfg, g, device)
+        x, drawn = sample_in_set(system, vf, level, n, cfg, g, device, key=99)
         if x is None:
             recheck = {"samples": 0, "drawn": drawn, "violations": None}
         else:
@@ -228,7 +277,7 @@ def conformal(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device,
     """eps(delta) from one batch of uniform rollouts; the largest candidate set whose eps <= cfg.epsilon."""
     n = cfg.conformal_samples
     t0 = time.perf_counter()
-    x = system.sample_states(n, g, device=device, verify=True)
+    x = uniform_states(system, n, as_streams(g, device), 98, cfg.candidate_batch, range(-(-n // cfg.candidate_batch)))
     v = vf.value(torch.zeros(n, device=device), x)
     bad = violations(system, vf, x, cfg)
     sec = time.perf_counter() - t0
@@ -243,41 +292,64 @@ def conformal(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device,
 
 
 # ---- volumes, and metrics against a ground truth ---------------------------------------------------
-def volumes(system: System, vf, verified: Verified, n: int, g: torch.Generator, device,
-            fixed: dict | None = None) -> dict:
+def uniform_states(system: System, n: int, streams: Streams, key: int, chunk: int, which: range,
+                   fixed: dict | None = None) -> torch.Tensor:
+    """Chunks ``which`` of n uniform states of the box of interest, chunk i from stream (key, i) (on a slice with
+    ``fixed``)."""
+    xs = [system.sample_states(min(chunk, n - i * chunk), streams.chunk(key, i), device=streams.device, verify=True)
+          for i in which]
+    x = torch.cat(xs) if xs else torch.zeros(0, system.state_dim, device=streams.device)
+    return slices.apply(system, x, fixed) if fixed else x
+
+
+def _chunk_sums(system: System, n: int, streams: Streams, key: int, chunk: int, fixed, fn) -> torch.Tensor:
+    """``fn(x)`` (a vector of sums) of every chunk of n uniform states, added up in chunk order: each rank
+    evaluates its chunks, and the same float64 sums come out whatever the number of ranks."""
+    nc = -(-n // chunk)
+    mine = [fn(uniform_states(system, n, streams, key, chunk, range(i, i + 1), fixed)).double() for i in _mine(nc)]
+    parts = _gathered(mine, streams.device)
+    total = torch.zeros_like(parts[0])
+    for part in parts:
+        total = total + part
+    return total
+
+
+def volumes(system: System, vf, verified: Verified, n: int, g, device, fixed: dict | None = None,
+            key: int = 200, chunk: int = 100_000) -> dict:
     """Learned (V in_set 0) and recovered (in the verified set) volumes: fractions of n uniform states of the
-    box of interest (on a slice with ``fixed``)."""
-    x = system.sample_states(n, g, device=device, verify=True)
-    if fixed:
-        x = slices.apply(system, x, fixed)
-    v = vf.value(torch.zeros(n, device=device), x)
-    return {"learned_volume": float(system.in_set(v, 0.0).float().mean()),
-            "recovered_volume": float(verified.contains(system, v).float().mean()), "volume_samples": n}
+    box of interest (on a slice with ``fixed``), evaluated chunk by chunk (shared over the ranks of torchrun)."""
+    def counts(x: torch.Tensor) -> torch.Tensor:
+        v = vf.value(torch.zeros(x.shape[0], device=x.device), x)
+        return torch.stack([system.in_set(v, 0.0).sum(), verified.contains(system, v).sum()])
+
+    learned, recovered = _chunk_sums(system, n, as_streams(g, device), key, chunk, fixed, counts).tolist()
+    return {"learned_volume": learned / n, "recovered_volume": recovered / n, "volume_samples": n}
 
 
-def compare(system: System, vf, truth, verified: Verified, n: int, g: torch.Generator, device,
-            fixed: dict | None = None) -> dict:
+def compare(system: System, vf, truth, verified: Verified, n: int, g, device, fixed: dict | None = None,
+            key: int = 300, chunk: int = 100_000) -> dict:
     """MSE of V(x, 0) against a ground truth, FP and FN rates of the verified set, the true volume."""
-    x = system.sample_states(n, g, device=device, verify=True)
-    if fixed:
-        x = slices.apply(system, x, fixed)
-    z = torch.zeros(n, device=device)
-    v = vf.value(z, x).double()
-    gt = truth.value(z.cpu(), x.cpu()).double().to(v.device)
-    ver = verified.contains(system, v)
-    true_good = system.in_set(gt, 0.0)
-    n_ver, n_true = int(ver.sum()), int(true_good.sum())
+    def sums(x: torch.Tensor) -> torch.Tensor:
+        z = torch.zeros(x.shape[0], device=x.device)
+        v = vf.value(z, x).double()
+        gt = truth.value(z.cpu(), x.cpu()).double().to(v.device)
+        ver, true_good = verified.contains(system, v), system.in_set(gt, 0.0)
+        return torch.stack([((v - gt) ** 2).sum(), ver.sum(), true_good.sum(), (ver & ~true_good).sum(),
+                            (~ver & true_good).sum(), (ver & true_good).sum(), system.in_set(v, 0.0).sum()])
+
+    sq, n_ver, n_true, fp, fn, hit, learned = _chunk_sums(system, n, as_streams(g, device), key, chunk, fixed,
+                                                          sums).tolist()
     good = system.good_set
     return {
         "samples": n,
-        "mse": float(((v - gt) ** 2).mean()),
+        "mse": sq / n,
         "true_volume": n_true / n,
         "recovered_volume": n_ver / n,
-        "learned_volume": float(system.in_set(v, 0.0).float().mean()),
-        "fp_rate": (int((ver & ~true_good).sum()) / n_ver) if n_ver else 0.0,
+        "learned_volume": learned / n,
+        "fp_rate": (fp / n_ver) if n_ver else 0.0,
         "fp_rate_denominator": "states in the verified set",
-        "fp_of_all": int((ver & ~true_good).sum()) / n,
-        "fn_rate": (int((~ver & true_good).sum()) / n_true) if n_true else 0.0,
+        "fp_of_all": fp / n,
+        "fn_rate": (fn / n_true) if n_true else 0.0,
         "fn_rate_denominator": f"truly {good} states",
-        "recovered_of_true": (int((ver & true_good).sum()) / n_true) if n_true else 0.0,
+        "recovered_of_true": (hit / n_true) if n_true else 0.0,
     }

@@ -1,5 +1,6 @@
 """Data-parallel training under torchrun: the batch split, and K = 2 Gloo ranks against one process."""
 
+import json
 import os
 import signal
 import subprocess
@@ -123,3 +124,27 @@ def test_a_sigterm_stops_every_rank_at_one_step_and_the_run_resumes(pretrained, 
     cfg = load_config(PIPELINE, "smoke", ["curriculum.steps=500", "curriculum.refine=false", "train.micro_batches=2"])
     stages.curriculum(cfg, d / "boot.h5", d / "pre.pt", tmp_path / "one.pt")
     assert _max_diff(_load(out), _load(tmp_path / "one.pt")) == 0.0
+
+
+def _untimed(d):
+    if isinstance(d, dict):
+        return {k: _untimed(v) for k, v in d.items() if k not in ("seconds", "rollouts_per_s")}
+    if isinstance(d, list):
+        return [_untimed(v) for v in d]
+    return d
+
+
+@pytest.mark.slow
+def test_verification_on_two_ranks_repeats_one_process(tmp_path):
+    """Rounds, re-check, volumes, metrics and the conformal curve split over two Gloo ranks (candidate batches
+    and rollout chunks from their own streams) give the numbers of one process, up to timings."""
+    script = str(ROOT / "tests" / "ddp_verify.py")
+    one, two = tmp_path / "one.json", tmp_path / "two.json"
+    r = subprocess.run([sys.executable, script, str(one)], capture_output=True, text=True, cwd=ROOT, env=_env())
+    assert r.returncode == 0, r.stderr[-3000:]
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", script,
+                        str(two)], capture_output=True, text=True, cwd=ROOT, env=_env())
+    assert r.returncode == 0, r.stderr[-3000:]
+    a, b = (json.loads(p.read_text()) for p in (one, two))
+    assert a["kind"] == "level" and len(a["rounds"]) >= 2 and a["rounds"][0]["violations"] > 0  # a real search
+    assert _untimed(a) == _untimed(b)

@@ -6,7 +6,7 @@ import math
 import time
 from pathlib import Path
 
-from reachcli import files, rng, slices
+from reachcli import distributed, files, rng, slices
 from reachcli import verify as ver
 from reachcli.artifacts import read_json, read_labels, runtime, write_json
 from reachcli.checkpoint import metrics_path
@@ -27,7 +27,7 @@ def same_system(path, vf: ValueFunction, system: System, what: str) -> None:
 def verify(config: Config, model_path: str | Path, out: str | Path, method: str | None = None,
            ground_truth_path: str | Path | None = None, log=print) -> dict:
     """The verified set of a learned V, its recovered volume, the conformal curve (and metrics against a truth)."""
-    system, device = build_system(config), resolve_device(config.device)
+    system, device = build_system(config), distributed.setup(resolve_device(config.device))
     vc = config.verify
     method = method or vc.method
     if method not in ("scenario", "conformal"):
@@ -39,11 +39,13 @@ def verify(config: Config, model_path: str | Path, out: str | Path, method: str 
     truth = load_value_function(ground_truth_path) if ground_truth_path is not None else None
     if truth is not None:
         same_system(ground_truth_path, truth, system, "a ground truth")
-    g = rng.generator(device, rng.stream_seed(config.seed, 3000))
+    g = ver.Streams(rng.stream_seed(config.seed, 3000), device)  # a stream per chunk: any number of ranks
+    log = log if distributed.is_main() else (lambda message: None)
     start = time.perf_counter()
     res = (ver.scenario if method == "scenario" else ver.conformal)(system, vf, vc, g, device, log)
     verified = res.pop("verified")
-    vols = ver.volumes(system, vf, verified, vc.volume_samples, g, device)
+    cb = vc.candidate_batch
+    vols = ver.volumes(system, vf, verified, vc.volume_samples, g, device, chunk=cb)
     report = {
         "verified_set": verified.kind,  # level | whole_box | empty
         "delta": verified.delta,  # a number for "level", else null
@@ -64,16 +66,20 @@ def verify(config: Config, model_path: str | Path, out: str | Path, method: str 
         "config_digest": config.digest(),
         **runtime(),
     }
-    report["slices"] = {name: {"fixed": fixed, **ver.volumes(system, vf, verified, vc.volume_samples, g, device, fixed)}
-                        for name, fixed in vc.slices.items()}
+    report["slices"] = {name: {"fixed": fixed, **ver.volumes(system, vf, verified, vc.volume_samples, g, device,
+                                                              fixed, key=201 + i, chunk=cb)}
+                        for i, (name, fixed) in enumerate(vc.slices.items())}
     if truth is not None:
         report["ground_truth"] = {"file": str(ground_truth_path),
-                                  **ver.compare(system, vf, truth, verified, vc.volume_samples, g, device)}
-        for name, fixed in vc.slices.items():
+                                  **ver.compare(system, vf, truth, verified, vc.volume_samples, g, device, chunk=cb)}
+        for i, (name, fixed) in enumerate(vc.slices.items()):
             report["slices"][name]["ground_truth"] = ver.compare(system, vf, truth, verified, vc.volume_samples, g,
-                                                                 device, fixed)
+                                                                 device, fixed, key=301 + i, chunk=cb)
     report["seconds"] = time.perf_counter() - start
-    write_json(out, report)
+    report["ranks"] = distributed.world()
+    if distributed.is_main():
+        write_json(out, report)
+    distributed.barrier()
     return report
 
 
