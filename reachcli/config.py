@@ -174,6 +174,7 @@ class VerifyConfig:
     dt: PosFloat = 0.0025  # rollout step of the learned policy (the reference's); must divide T
     integrator: Integrator = "euler"  # euler (the reference's) | rk4
     recheck: bool = True  # re-check the final delta on fresh samples
+    start: Literal["box", "learned"] = "box"  # round 1's set: the whole box (the paper's) or the learned set
     volume_samples: PosInt = 1_000_000  # uniform states for the volumes
     candidate_batch: PosInt = 100_000  # rejection sampling of states above delta
     max_candidates: PosInt = 10_000_000

@@ -178,13 +178,16 @@ def violator_values(system: System, v: torch.Tensor) -> dict | None:
 
 
 # ---- the conformal curve ---------------------------------------------------------------------------
-def conformal_curve(system: System, v: torch.Tensor, bad: torch.Tensor, levels: int, beta: float) -> list[dict]:
-    """eps(delta) from uniform samples of the box: V at each sample and whether its rollout failed.
+def conformal_curve(system: System, v: torch.Tensor, bad: torch.Tensor, levels: int, beta: float,
+                    share: float | None = None) -> list[dict]:
+    """eps(delta) from uniform samples of the box (or, with ``share``, of the learned set, which holds that
+    share of the box): V at each sample and whether its rollout failed.
 
-    The candidates are the whole box, then ``levels`` levels from 0 to the deepest violator inside the
-    learned set. At each, eps bounds P(violation | x in S_delta) with confidence 1 - beta over all
-    candidates at once: n counts the samples inside S_delta, k the violators among them, and each
-    candidate gets beta / (levels + 1) (a union bound, since the level is chosen from these samples).
+    The candidates are the whole box (only from samples of the box), then ``levels`` levels from 0 to the
+    deepest violator inside the learned set. At each, eps bounds P(violation | x in S_delta) with confidence
+    1 - beta over all candidates at once: n counts the samples inside S_delta, k the violators among them, and
+    each candidate gets beta / (levels + 1) (a union bound, since the level is chosen from these samples).
+    Samples uniform in the learned set are uniform in each S_delta inside it, so its levels keep their bound.
     """
     deep = system.depth(v.double()).cpu().numpy()
     bad = bad.cpu().numpy()
@@ -192,13 +195,16 @@ def conformal_curve(system: System, v: torch.Tensor, bad: torch.Tensor, levels: 
     worst = deep[bad & (deep >= 0)]
     top = float(worst.max()) if worst.size else 0.0
     grid = np.linspace(0.0, top, levels) if top > 0 else np.zeros(1)
-    curve = [{"set": "whole_box", "delta": None, "in_set": int(deep.size), "violations": int(bad.sum()),
-              "volume": 1.0, "epsilon": epsilon_bound(int(bad.sum()), int(deep.size), b)}]
+    curve = []
+    if share is None:
+        curve.append({"set": "whole_box", "delta": None, "in_set": int(deep.size), "violations": int(bad.sum()),
+                      "volume": 1.0, "epsilon": epsilon_bound(int(bad.sum()), int(deep.size), b)})
     for lev in grid:
         inside = deep > lev
         n_in, k = int(inside.sum()), int((bad & inside).sum())
         curve.append({"set": "level", "delta": float(system.depth(torch.tensor(float(lev)))), "in_set": n_in,
-                      "violations": k, "volume": n_in / deep.size, "epsilon": epsilon_bound(k, n_in, b)})
+                      "violations": k, "volume": n_in / deep.size * (1.0 if share is None else share),
+                      "epsilon": epsilon_bound(k, n_in, b)})
     return curve
 
 
@@ -213,9 +219,19 @@ def choose(curve: list[dict], epsilon: float) -> Verified:
 # ---- the two schemes -------------------------------------------------------------------------------
 def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, log=print) -> dict:
     """The iterative zero-violation scenario scheme, a re-check of the final delta, and the conformal curve of
-    round 1 (whose samples are uniform over the whole box)."""
+    round 1's samples.
+
+    Round 1 samples the whole box (``verify.start: box``, the paper's and the reference's) or the learned
+    set S_0 (``learned``). From the box, most learned-unsafe samples fail and only the violators inside S_0
+    can set the next delta, so a round in S_0 searches it with all N samples. The guarantee is the same
+    either way (it comes from the last round, N fresh samples of the final S_delta with no violation, and
+    the fresh re-check), but the delta is not: the thorough first search finds S_0's worse violators
+    more often, so the learned start ends at a delta no smaller than the box start's (measured in
+    tests/test_verify.py and benchmarks/LOG.md), for a round fewer at times. The box start stays the
+    default for that, and because it alone can certify the whole box (no rollout of it fails).
+    """
     n = scenario_count(cfg.epsilon, cfg.beta)
-    level = -system.sign * math.inf
+    level = 0.0 if cfg.start == "learned" else -system.sign * math.inf
     rounds, curve, empty = [], None, False
     for r in range(cfg.rounds):
         t0 = time.perf_counter()
@@ -233,7 +249,8 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
         nv = int(bad.sum())
         sec = time.perf_counter() - t0
         if r == 0:
-            curve = conformal_curve(system, v, bad, cfg.conformal_levels, cfg.beta)
+            share = None if whole else n / max(drawn, 1)  # S_0's share of the box, from the draws it took
+            curve = conformal_curve(system, v, bad, cfg.conformal_levels, cfg.beta, share)
         w = violator_values(system, v[bad])
         rounds.append({"round": r + 1, "delta": None if whole else level, "samples": n, "drawn": drawn,
                        "violations": nv, "seconds": sec, "rollouts_per_s": n / sec, "violator_values": w})
@@ -270,7 +287,8 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
         holds = converged
     return {"verified": verified, "rounds": rounds, "scenario_samples": n, "recheck": recheck,
             "converged": converged, "guarantee_holds": bool(holds), "curve": curve,
-            "curve_source": "round 1: uniform over the box"}
+            "curve_source": "round 1: uniform over the box" if cfg.start == "box" else
+            "round 1: uniform over the learned set (volumes scaled by its share of the draws)", "start": cfg.start}
 
 
 def conformal(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, log=print) -> dict:

@@ -82,6 +82,29 @@ def test_planted_violations_raise_delta_to_zero_violations(truth):
     assert honest["verified"].delta < res["verified"].delta - 0.15
 
 
+def test_starting_in_the_learned_set_searches_it_harder(truth):
+    """The box's round 1 spends most rollouts on learned-unsafe states, which fail whatever delta becomes; a
+    round 1 in S_0 (the same candidate stream, so the box round's S_0 samples are a prefix of its samples)
+    finds S_0's worst violator no less often: never more rounds, and a delta no smaller. Both certify."""
+    s = Drone2D()
+    vf = Shifted(truth, 0.3)
+    rounds, deltas = {"box": [], "learned": []}, {"box": [], "learned": []}
+    for seed in range(4):
+        first = {}
+        for start in ("box", "learned"):
+            r = ver.scenario(s, vf, small(start=start), torch.Generator().manual_seed(seed), "cpu", log=lambda m: None)
+            assert r["converged"] and r["guarantee_holds"] and r["verified"].kind == "level"
+            rounds[start].append(len(r["rounds"]))
+            deltas[start].append(r["verified"].delta)
+            first[start] = r["rounds"][0]
+        assert first["box"]["delta"] is None and first["learned"]["delta"] == 0.0
+        assert first["box"]["violations"] > 2 * first["learned"]["violations"]
+        assert first["learned"]["violator_values"]["worst"] >= first["box"]["violator_values"]["worst"]
+    assert all(a <= b for a, b in zip(rounds["learned"], rounds["box"], strict=True))
+    assert sum(rounds["learned"]) < sum(rounds["box"])
+    assert np.mean(deltas["learned"]) >= np.mean(deltas["box"])
+
+
 def direct_beta_quantile(q, a, b, n=200001):
     """The q-quantile of Beta(a, b) by integrating its density on a fine grid (no special functions)."""
     x = np.linspace(0, 1, n)
@@ -202,7 +225,7 @@ def test_a_fully_verified_box_is_the_whole_box(tmp_path):
     from reachcli.config import load_config
 
     s = FarWall()
-    res = ver.scenario(s, Boundary(s), small(), torch.Generator().manual_seed(0), "cpu", log=lambda m: None)
+    res = ver.scenario(s, Boundary(s), small(start="box"), torch.Generator().manual_seed(0), "cpu", log=lambda m: None)
     assert res["rounds"][0]["violations"] == 0 and res["verified"] == ver.Verified("whole_box")
     assert res["guarantee_holds"]
     vols = ver.volumes(s, Boundary(s), res["verified"], 5000, torch.Generator().manual_seed(1), "cpu")
@@ -212,7 +235,7 @@ def test_a_fully_verified_box_is_the_whole_box(tmp_path):
     x1 = np.broadcast_to(axes[0][:, None], (31, 41))
     write_groundtruth(tmp_path / "v.h5", axes, np.array([1.0, 0.0]), np.stack([x1 + 10.0] * 2),
                       {"system": "toy_systems:FarWall", **system_attrs(s)})
-    cfg = load_config(None, None, ["verify.epsilon=0.05", "verify.beta=0.001", "verify.dt=0.01",
+    cfg = load_config(None, None, ["verify.start=box", "verify.epsilon=0.05", "verify.beta=0.001", "verify.dt=0.01",
                                    "verify.volume_samples=5000", "verify.candidate_batch=5000"],
                       system="toy_systems:FarWall")
     report = stages.verify(cfg, tmp_path / "v.h5", tmp_path / "verify.json", log=lambda m: None)
