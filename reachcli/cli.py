@@ -33,7 +33,7 @@ FLAGS = {"shard": "--shard", "from_time": "--from-time", "to_time": "--to-time",
          "system": "--system", "verify.epsilon": "--epsilon", "verify.beta": "--beta",
          "verify.method": "--method", "filter.episodes": "--episodes", "filter.filters": "--filters",
          "filters": "--filters", "episodes": "--episodes",
-         "methods": "--method"}
+         "methods": "--method", "shards": "--shards", "gpus": "--gpus"}
 
 SHARED_STAGES = ("pretrain", "curriculum", "finetune", "verify")  # the stages that share their work under torchrun
 
@@ -370,6 +370,38 @@ def compare_cmd(
                         case.folder, method, log=lambda m: typer.echo(m, err=True))
     typer.echo(cmp.format_table(table))
     _done(case.folder / "compare.json", f"{len(table['rows'])} methods at {table['budget_steps']:,} training steps")
+
+
+@app.command("slurm")
+def slurm_cmd(
+    system: SystemOpt = None, config: ConfigOpt = None, profile: ProfileOpt = None, set_: SetOpt = None,
+    seed: SeedOpt = None, device: DeviceOpt = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Folder for the scripts (default <case folder>/slurm).")]
+    = None,
+    shards: Annotated[int, typer.Option("--shards", help="gen-mpc array tasks (1: one job, no merge).")] = 4,
+    gpus: Annotated[int, typer.Option("--gpus", help="GPUs (torchrun ranks) per training and verify job.")] = 1,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Run the DAG's commands here in dependency order.")]
+    = False,
+) -> None:
+    """A whole case study as SLURM jobs chained by afterok (gen-mpc array, merge, bootstrap, pretrain, curriculum
+    segments with refine jobs, finetune, ground truth, verify, plot), training jobs requeued on preemption."""
+    from reachcli import slurm
+
+    case = Case(system, config, profile, set_, seed, device)
+    name = config.stem if config is not None else case.cfg.system.replace(":", "_").replace(".", "_")
+    jobs = slurm.plan(case.cfg, name, case.source, profile, seed, case.folder, shards, case.cfg.device,
+                      sets=set_ or [], gpus=gpus)
+    reach = [sys.executable, "-m", "reachcli.cli"]
+    if dry_run:
+        case.start("slurm --dry-run", case.folder)
+        slurm.run_local(jobs, reach, log=lambda m: typer.echo(m, err=True))
+        typer.echo(f"ran the {len(jobs)} jobs of {case.folder} here in dependency order")
+        return
+    scripts = out or case.folder / "slurm"
+    case.start("slurm", scripts)
+    paths = slurm.write(jobs, case.folder, scripts, Path.cwd(), reach=reach, prefix=f"reach-{name}",
+                        torchrun=[sys.executable, "-m", "torch.distributed.run"])
+    _done(scripts, f"{len(paths) - 1} job scripts; submit them with bash {paths[-1]}")
 
 
 @app.command("stamp")
