@@ -1,7 +1,11 @@
-"""gen-mpc + bootstrap speed on drone2d with the paper's settings (N = 100, R = 10, dt = 0.02).
+"""gen-mpc + bootstrap speed with the paper's settings (drone2d: N = 100, R = 10, dt = 0.02; --system quadrotor).
 
-Prints initial states/s, labels/s after bootstrap and peak memory, at |D_MPC| = 300 and 10,000.
-Each size runs in a fresh subprocess so its peak RSS is its own. Run:
+Prints initial states/s, labels/s after bootstrap and peak memory, at |D_MPC| = 300 and 10,000 (batches
+of up to 1,000 with the reference's random horizons) and, for a negative size, that many states in one
+batch with every state at the full horizon T (the side-by-side figures of ../shared/PERF_NOTES.md).
+Each size runs in a fresh subprocess so its peak RSS is its own. To compare two versions of the MPC in
+one process, interleaved, use benchmarks/mpc_ab.py. Run:
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/mpc_speed.py --system drone2d --sizes -1000 --threads 1
     .venv/bin/python benchmarks/mpc_speed.py [--sizes 300 10000] [--threads 2] [--device cpu]
 """
 

@@ -214,6 +214,19 @@ class System:
         cb = self.control_bounds
         return [float(v) for v in 0.5 * (cb[:, 1] - cb[:, 0])]
 
+    def mpc_fused_applies(self) -> bool:
+        """Whether :meth:`mpc_fused_costs` computes this instance's costs (a system may define it for one of
+        its failure functions only)."""
+        return False
+
+    def mpc_fused_costs(self, x0: torch.Tensor, u: torch.Tensor, steps: torch.Tensor, k_min: int, dt: float,
+                        perturb_step) -> torch.Tensor:
+        """Optional, for speed: the MPC's Euler costs ``[B, N]`` of samples ``u [H, m, B, N]`` from ``x0 [B, n]``
+        (horizons ``steps [B]``, all at least ``k_min``), calling ``perturb_step(h)`` to fill ``u[h]`` just
+        before step h. The same numbers as the generic rollout (the MPC checks a few at its first iteration and
+        falls back with a warning); each state component can be its own contiguous ``[B, N]`` tensor."""
+        raise NotImplementedError
+
     def describe(self) -> dict:
         """Plain-data summary, stored as provenance."""
         return {

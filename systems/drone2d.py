@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 
@@ -64,3 +65,32 @@ class Drone2D(ControlAffineSystem):
 
     def mpc_noise_std(self) -> list[float]:
         return [math.sqrt(2.0)]
+
+    # ---- the MPC's fused rollout (Euler, l = min(z, 3 - z)) -----------------------------------------
+    def mpc_fused_applies(self) -> bool:
+        return True
+
+    def mpc_fused_costs(self, x0: torch.Tensor, u: torch.Tensor, steps: torch.Tensor, k_min: int,
+                       dt: float, perturb_step: Callable[[int], None]) -> torch.Tensor:
+        """Costs ``[B, N]`` of ``u [H, m, B, N]`` (filled step by step by ``perturb_step``): Euler, min(z, 3 - z)."""
+        h_max, _, b, n = u.shape
+        z = x0[:, 0:1].expand(b, n).contiguous()
+        vz = x0[:, 1:2].expand(b, n).contiguous()
+        ak = dt * x0[:, 2:3]  # [B, 1]
+        gdt = dt * self.gravity
+        zmin, zmax = z.clone(), z.clone()
+        lo_t, hi_t = torch.empty_like(z), torch.empty_like(z)
+        for h in range(h_max):
+            perturb_step(h)
+            z.add_(vz, alpha=dt)
+            vz.addcmul_(ak, u[h, 0]).sub_(gdt)
+            if h < k_min:
+                torch.minimum(zmin, z, out=zmin)
+                torch.maximum(zmax, z, out=zmax)
+            else:
+                on = (steps > h).unsqueeze(1)
+                torch.minimum(zmin, z, out=lo_t)
+                torch.maximum(zmax, z, out=hi_t)
+                zmin = torch.where(on, lo_t, zmin)
+                zmax = torch.where(on, hi_t, zmax)
+        return torch.minimum(zmin, 3.0 - zmax)

@@ -7,6 +7,7 @@ quaternion is renormalised after sampling and after every integration step (``wr
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 
@@ -220,3 +221,68 @@ class Quadrotor(ControlAffineSystem):
     def mpc_noise_std(self) -> list[float]:
         """The reference's eps_var = [20, 8, 8, 4] used as variances."""
         return [math.sqrt(self.thrust_max), *(math.sqrt(a) for a in self.alpha_max)]
+
+    # ---- the MPC's fused rollout (Euler, the reference's l) -----------------------------------------
+    def mpc_fused_applies(self) -> bool:
+        return self.failure == "reference"
+
+    def mpc_fused_costs(self, x0: torch.Tensor, u: torch.Tensor, steps: torch.Tensor, k_min: int,
+                         dt: float, perturb_step: Callable[[int], None]) -> torch.Tensor:
+        """Costs ``[B, N]`` of ``u [H, 4, B, N]``: Euler with the renormalised quaternion, the reference's l.
+
+        pz and vz are skipped: nothing else (neither l nor another component) reads them.
+        """
+        h_max, _, b, n = u.shape
+
+        def comp(i: int) -> torch.Tensor:
+            return x0[:, i:i + 1].expand(b, n).contiguous()
+
+        px, py, qw, qx, qy, qz, vx, vy, wx, wy, wz = (comp(i) for i in (0, 1, 3, 4, 5, 6, 7, 8, 10, 11, 12))
+        q2 = [torch.empty_like(px) for _ in range(4)]
+        nxh, nyh, nz, rho, pn, a, den, t = (torch.empty_like(px) for _ in range(8))
+        arm, big_r = self.arm, self.collision_radius
+        acc = 2.0 * dt * self.thrust_coef / self.mass  # the factor 2 of body_z's c_x, c_y
+        hdt, kdt = 0.5 * dt, dt * 5.0 / 9.0
+
+        def rho_minus_w() -> torch.Tensor:
+            """rho - w of the current state into ``a``; keeps n/2 (x, y) and n_z for the next step."""
+            torch.mul(qw, qy, out=nxh).addcmul_(qx, qz)  # c_x / 2
+            torch.mul(qy, qz, out=nyh).addcmul_(qw, qx, value=-1.0)  # c_y / 2
+            torch.mul(qx, qx, out=nz).addcmul_(qy, qy).mul_(-2.0).add_(1.0)
+            torch.mul(px, px, out=rho).addcmul_(py, py).sqrt_()
+            torch.mul(px, nxh, out=pn).addcmul_(py, nyh)  # (p . n) / 2
+            torch.mul(nz, rho, out=a).abs_()  # |n_z| rho
+            torch.mul(a, a, out=den).addcmul_(pn, pn, value=4.0).clamp_min_(TINY).sqrt_()
+            a.div_(den)  # w / arm
+            return torch.add(rho, a, alpha=-arm, out=a)
+
+        dmin = rho_minus_w().clone()
+        for h in range(h_max):
+            perturb_step(h)
+            f, ax, ay, az = u[h].unbind(0)
+            px.add_(vx, alpha=dt)
+            py.add_(vy, alpha=dt)
+            vx.addcmul_(f, nxh, value=acc)
+            vy.addcmul_(f, nyh, value=acc)
+            # q + dt q (x) (0, w) / 2 from the old q and w
+            torch.addcmul(qw, wx, qx, value=-hdt, out=q2[0]).addcmul_(wy, qy, value=-hdt).addcmul_(wz, qz, value=-hdt)
+            torch.addcmul(qx, wx, qw, value=hdt, out=q2[1]).addcmul_(wz, qy, value=hdt).addcmul_(wy, qz, value=-hdt)
+            torch.addcmul(qy, wy, qw, value=hdt, out=q2[2]).addcmul_(wz, qx, value=-hdt).addcmul_(wx, qz, value=hdt)
+            torch.addcmul(qz, wz, qw, value=hdt, out=q2[3]).addcmul_(wy, qx, value=hdt).addcmul_(wx, qy, value=-hdt)
+            # w + dt (gyroscopic terms + alpha) from the old w
+            torch.mul(wy, wz, out=t)
+            wy.addcmul_(wx, wz, value=kdt).add_(ay, alpha=dt)
+            wx.add_(t, alpha=-kdt).add_(ax, alpha=dt)
+            wz.add_(az, alpha=dt)
+            # renormalise the quaternion
+            torch.mul(q2[0], q2[0], out=t).addcmul_(q2[1], q2[1]).addcmul_(q2[2], q2[2]).addcmul_(q2[3], q2[3])
+            t.sqrt_().clamp_min_(TINY)
+            for qi in q2:
+                qi.div_(t)
+            (qw, qx, qy, qz), q2 = q2, [qw, qx, qy, qz]
+            d = rho_minus_w()
+            if h < k_min:
+                torch.minimum(dmin, d, out=dmin)
+            else:
+                dmin = torch.where((steps > h).unsqueeze(1), torch.minimum(dmin, d), dmin)
+        return dmin.clamp_min_(0.0).sub_(big_r)

@@ -13,6 +13,7 @@ from reachcli.errors import ReachError
 from reachcli.labels import mpc
 from reachcli.rollout import step
 from systems import Drone2D
+from systems.quadrotor import Quadrotor
 
 DT = 0.02
 # RK4 integrates the drone's piecewise-constant accelerations exactly, so a label is l sampled every dt along
@@ -141,16 +142,23 @@ def test_uniform_perturbations_stay_within_sqrt3_std():
 
 
 def record_iterations(monkeypatch) -> list:
-    """(nominal [H, B, m], samples [H, B, N, m]) of every MPC iteration, copied (the sample buffer is reused)."""
+    """(nominal [H, B, m], samples [H, B, N, m]) of every MPC iteration, copied (the sample buffer is reused):
+    from perturb (the generic iteration) or from the fused rollout's sampler (drone2d, quadrotor)."""
     calls = []
-    real = mpc.perturb
+    real, real_fused = mpc.perturb, mpc._FusedSampler.iteration
 
     def spy(nominal, cfg, std, lo, hi, noise):
         u = real(nominal, cfg, std, lo, hi, noise)
         calls.append((nominal.clone(), u.clone()))
         return u
 
+    def spy_fused(self, fused, system, x0, steps, k_min, nom, it):
+        u, j = real_fused(self, fused, system, x0, steps, k_min, nom, it)
+        calls.append((nom.clone(), u.clone()))
+        return u, j
+
     monkeypatch.setattr(mpc, "perturb", spy)
+    monkeypatch.setattr(mpc._FusedSampler, "iteration", spy_fused)
     return calls
 
 
@@ -329,3 +337,131 @@ def test_rk4_removes_eulers_bias_in_free_fall():
     for _ in range(60):
         euler = step(s, euler, u, 0.02, "euler")
     assert float(euler[0, 0]) - z_true == pytest.approx(9.8 * 1.2 * 0.01, rel=1e-3)  # g T dt / 2 too high
+
+
+# ---- the fused rollouts of drone2d and the quadrotor, and the noise they reuse ------------------------------
+def fused_costs(system, x0, u, steps, dt=DT):
+    """The fused rollout's costs ``[B, N]`` of samples ``u [H, B, N, m]`` (no perturbation: u as given)."""
+    ut = u.permute(0, 3, 1, 2).contiguous()
+    fused = mpc._fused_rollout(system, MPCConfig(dt=dt), None)
+    return fused(system, x0, ut, steps, int(steps.min()), dt, lambda k: None)
+
+
+@pytest.mark.parametrize("system", [Drone2D(), Quadrotor()], ids=["drone2d", "quadrotor"])
+def test_fused_rollouts_are_the_generic_costs(system):
+    """The fused Euler rollouts give rollout_cost's numbers (float32 rounding apart) for random controls in the box,
+    horizons that differ per state included; other integrators, a terminal cost, a subclass or the exact quadrotor l
+    use the generic iteration."""
+    g = torch.Generator().manual_seed(0)
+    b, n, h = 12, 16, 50
+    x0 = system.sample_states(b, g)
+    cb = system.control_bounds.float()
+    u = cb[:, 0] + torch.rand(h, b, n, system.control_dim, generator=g) * (cb[:, 1] - cb[:, 0])
+    for steps in (torch.full((b,), h), torch.randint(1, h + 1, (b,), generator=g)):
+        ref = mpc.rollout_cost(system, x0.unsqueeze(1).expand(b, n, -1), u, steps.unsqueeze(1).expand(b, n), DT)
+        torch.testing.assert_close(fused_costs(system, x0, u, steps), ref, atol=2e-5, rtol=1e-5)
+    assert mpc._fused_rollout(system, MPCConfig(integrator="rk4"), None) is None
+    assert mpc._fused_rollout(system, MPCConfig(), lambda x: x[..., 0]) is None
+    assert mpc._fused_rollout(type("Sub", (type(system),), {"dynamics": lambda self, x, u: 0 * x})(), MPCConfig(),
+                              None) is None  # a subclass with other dynamics and no fused rollout of its own
+    assert mpc._fused_rollout(Quadrotor(failure="exact"), MPCConfig(), None) is None
+
+
+def test_a_system_changed_without_its_fused_rollout_falls_back(monkeypatch):
+    """The first iteration checks the fused costs against the system's own dynamics and l: a mismatch warns and
+    runs the generic iteration, whose labels are the costs of their controls."""
+    monkeypatch.setattr(mpc, "_FUSED_BROKEN", set())
+    monkeypatch.setattr(Drone2D, "boundary", lambda self, x: 1.0 - (x[..., 0] - 1.0).abs())
+    s = Drone2D()
+    with pytest.warns(RuntimeWarning, match="fused rollout of Drone2D disagrees"):
+        res = mpc.generate(s, small(), seed=0)
+    assert Drone2D in mpc._FUSED_BROKEN
+    _, cost = replay_controls(s, torch.from_numpy(res["x"]), torch.from_numpy(res["traj_u"]), DT, "euler")
+    np.testing.assert_allclose(res["v"], cost.numpy(), atol=1e-5, rtol=0)
+
+
+def test_quadrotor_labels_are_costs_of_their_controls():
+    s = Quadrotor()
+    cfg = MPCConfig(num_states=24, batch_size=12, samples=16, iterations=3, horizon_sampling="per_state")
+    res = mpc.generate(s, cfg, seed=0)
+    _, cost = replay_controls(s, torch.from_numpy(res["x"]), torch.from_numpy(res["traj_u"]), cfg.dt, "euler")
+    np.testing.assert_allclose(res["v"], cost.numpy(), atol=1e-5, rtol=0)
+    assert np.all(res["v"] <= s.boundary(torch.from_numpy(res["x"])).numpy() + 1e-6)
+
+
+@pytest.mark.parametrize("system", [Drone2D(), Quadrotor()], ids=["drone2d", "quadrotor"])
+def test_labels_do_not_depend_on_the_thread_count(system):
+    """Two threads run the fused rollout in blocks of states on two threads and the noise streams side by side:
+    the same numbers as one thread. The same seed gives the same labels."""
+    cfg = MPCConfig(num_states=700, batch_size=700, samples=100, iterations=2, horizon=0.3)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = mpc.generate(system, cfg, seed=5)
+        again = mpc.generate(system, cfg, seed=5)
+        torch.set_num_threads(2)
+        two = mpc.generate(system, cfg, seed=5)
+    finally:
+        torch.set_num_threads(threads)
+    for key in ("x", "v", "traj_u"):
+        np.testing.assert_array_equal(one[key], again[key])
+        np.testing.assert_array_equal(one[key], two[key])
+
+
+def test_reused_noise_is_what_alg1_draws(monkeypatch):
+    """The fused iteration draws one noise tensor per optimize call and gives state b row (b + i) mod P at
+    iteration i (mpc._FusedSampler). What Alg. 1 needs of the perturbations still holds, measured on the samples
+    themselves (a small std and a zero nominal: nothing is clipped, so (u - nominal) / std is the noise): zero
+    mean and unit std; no correlation between samples, between time steps, between states of one iteration, nor
+    between the iterations of one state (whose rows are distinct: fresh draws for it). The only reuse is the
+    documented one, across two different states at two different iterations."""
+    s = Drone2D()
+    b, n, iters, sd = 40, 64, 5, 0.05
+    cfg = small(samples=n, iterations=iters, noise_std=[sd], nominal=[0.0])
+    g = torch.Generator().manual_seed(0)
+    x0 = s.sample_states(b, g)
+    steps = torch.full((b,), 60)
+    calls = record_iterations(monkeypatch)
+    mpc.optimize(s, x0, steps, mpc.nominal_controls(s, cfg, x0, 60), cfg, iters, g)
+    assert len(calls) == iters
+    eps = torch.stack([(u - nom[:, :, None]) / sd for nom, u in calls])[..., 0]  # [R, H, B, N]
+    assert float(eps[..., 0].abs().max()) == 0.0  # sample 0 is the nominal
+    assert float(calls[-1][1].abs().max()) < 0.9  # nothing clipped
+    e = eps[..., 1:]
+    assert abs(float(e.mean())) < 0.01 and float(e.std()) == pytest.approx(1.0, abs=0.01)
+
+    def corr(a, c):
+        a, c = a.flatten().double(), c.flatten().double()
+        return float(torch.corrcoef(torch.stack([a, c]))[0, 1])
+
+    lim = 4 / math.sqrt(e[0, :, :, 1:].numel())  # 4 standard errors of a correlation of independent draws
+    assert abs(corr(e[:, :, :, 1:], e[:, :, :, :-1])) < lim  # samples
+    assert abs(corr(e[:, 1:], e[:, :-1])) < lim  # time steps
+    assert abs(corr(e[:, :, 1:], e[:, :, :-1])) < lim  # states, one iteration
+    for i in range(iters):
+        for k in range(i):
+            assert abs(corr(e[i], e[k])) < lim  # the iterations of each state: fresh
+            assert not bool((e[i] == e[k]).all(-1).any())  # no sequence reused by the same state
+    torch.testing.assert_close(e[1:, :, :-1], e[:-1, :, 1:], atol=2e-4, rtol=0)  # state b at i: b + 1 at i - 1
+
+
+def test_reused_noise_keeps_the_label_distribution(monkeypatch):
+    """drone2d, 400 states at the full horizon, the same states: labels with the reused noise, with a fresh draw
+    every iteration (the old draws, number for number for m = 1) and from the generic iteration agree within
+    sampling error: a two-sample KS test, the paired mean difference within 4 standard errors, the quartiles."""
+    ks_2samp = pytest.importorskip("scipy.stats").ks_2samp
+    s = Drone2D()
+    cfg = small(num_states=400, batch_size=400, samples=32, iterations=6)
+
+    def labels(**flags):
+        for k, v in flags.items():
+            monkeypatch.setattr(mpc, k, v)
+        return mpc.generate(s, cfg, seed=11)["v"]
+
+    new = labels(_REUSE=True, _FUSED=True)
+    for old in (labels(_REUSE=False, _FUSED=True), labels(_FUSED=False)):
+        assert ks_2samp(new, old).pvalue > 0.01
+        d = new - old
+        assert abs(d.mean()) < 4 * d.std() / math.sqrt(len(d)) + 1e-6
+        np.testing.assert_allclose(np.quantile(new, [0.25, 0.5, 0.75]), np.quantile(old, [0.25, 0.5, 0.75]),
+                                   atol=0.05)

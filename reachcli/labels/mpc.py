@@ -9,12 +9,18 @@ sequence: an under-approximation of V for avoid problems. The only Python loop i
 With a value function (refinement, spec section 2), the first ``floor(0.4 R)`` iterations optimise
 only the effective horizon up to ``t_switch`` with ``V(x, t_switch)`` as terminal cost and continue
 the nominal with the learned policy; the remaining iterations score full-horizon trajectory costs.
+
+drone2d and the quadrotor (Euler, no terminal cost) pick their samples with a fused rollout and one
+noise draw per call (``_FusedSampler``: each state still gets fresh i.i.d. perturbations at every
+iteration); every other case runs the generic iteration. Either way the labels and trajectories come
+from the generic rollout of the chosen controls.
 """
 
 from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -70,11 +76,12 @@ def rollout_cost(
 
 
 class NoiseSource:
-    """Standard-normal or uniform noise from a fixed number of RNG streams, filled in parallel.
+    """Standard-normal or uniform noise from a fixed number of RNG streams.
 
-    Torch's CPU samplers are single-threaded and the noise is most of the MPC's work, so each
-    stream fills its own slice of a reused buffer on a thread of its own. The streams are derived
-    from one generator, so the noise depends only on the seed, not on the thread count.
+    The streams are derived from one generator and each fills its own slice (along the first dimension) of
+    a reused buffer, so the noise depends only on the seed, not on the thread count. Torch's CPU samplers
+    are single-threaded: with ``torch.get_num_threads() >= 2`` the streams fill their slices on threads of
+    their own; at one thread they fill them one after the other on the caller's thread (the same numbers).
     """
 
     STREAMS = 2
@@ -91,7 +98,8 @@ class NoiseSource:
         self.buf: torch.Tensor | None = None
 
     def fill(self, shape: tuple[int, ...], kind: str, dtype, device) -> torch.Tensor:
-        if self.buf is None or tuple(self.buf.shape) != shape or self.buf.dtype != dtype:
+        """The next draw of ``shape`` (a reused buffer: valid until the next call)."""
+        if self.buf is None or tuple(self.buf.shape) != tuple(shape) or self.buf.dtype != dtype:
             self.buf = torch.empty(shape, dtype=dtype, device=device)
         parts = self.buf.chunk(self.STREAMS, 0)
 
@@ -101,7 +109,7 @@ class NoiseSource:
             else:
                 parts[i].uniform_(-math.sqrt(3.0), math.sqrt(3.0), generator=self.gens[i])
 
-        if self.buf.device.type == "cpu":
+        if self.buf.device.type == "cpu" and len(parts) > 1 and torch.get_num_threads() > 1:
             if NoiseSource._pool is None:
                 NoiseSource._pool = ThreadPoolExecutor(self.STREAMS)
             list(NoiseSource._pool.map(job, range(len(parts))))
@@ -123,6 +131,136 @@ def perturb(nominal: torch.Tensor, cfg: MPCConfig, std: torch.Tensor, lo: torch.
     u = torch.clamp_(u, lo, hi) if m > 1 else torch.clamp_(u, float(lo), float(hi))
     u[:, :, 0] = nominal
     return u
+
+
+# ---- fused rollouts of the built-in systems (the MPC's hot loop) -------------------------------
+# The generic iteration (perturb, then rollout_cost) keeps states as [B, N, n] and calls the system's
+# dynamics and l, which stack and slice along the last dimension: most of its time is those strided
+# copies, and the rest is drawing N x H x m normals per state and iteration. For the two case studies
+# whose MPC is long (drone2d, the quadrotor; Euler, no terminal cost), the system's own fused rollout
+# (System.mpc_fused_costs, beside its dynamics) keeps each state component as its own contiguous [B, N]
+# tensor and updates it in place with a few fused ops; the sampler below perturbs one time step at a
+# time just before it is integrated (in cache, one component at a time with scalar std and bounds) and
+# draws the noise once per optimize call (_FusedSampler: the same law for every state). These only
+# pick the best sample: the labels and the stored trajectories are always
+# the generic rollout of the chosen controls (solve_batch), so a label is the cost of its stored
+# sequence whatever happens here. ``_check_fused`` compares the fused costs with rollout_cost on a few
+# sequences at the first iteration of every call and falls back to the generic iteration (with a
+# warning) if a system was changed without its fused rollout.
+_FUSED = True  # tests and benchmarks switch it off to run the generic iteration
+_REUSE = True  # one noise draw per optimize call (see _FusedSampler); False: a fresh draw every iteration
+_FUSED_BROKEN: set[type] = set()
+
+
+def _fused_rollout(system: System, cfg: MPCConfig, terminal) -> Callable | None:
+    """The system's fused rollout (``System.mpc_fused_costs``) where it applies: Euler, no terminal cost, and
+    the class that defines it also defines the dynamics and l in use (a subclass that changes either
+    without its own fused rollout takes the generic iteration)."""
+    if not _FUSED or terminal is not None or cfg.integrator != "euler" or type(system) in _FUSED_BROKEN:
+        return None
+    cls = type(system)
+    owner = next(c for c in cls.__mro__ if "mpc_fused_costs" in c.__dict__)
+    if owner is System or not system.mpc_fused_applies():
+        return None
+    if cls.dynamics is not owner.dynamics or cls.boundary is not owner.boundary:
+        return None
+    return cls.mpc_fused_costs
+
+
+def _check_fused(system: System, x0: torch.Tensor, u: torch.Tensor, steps: torch.Tensor, dt: float,
+                 j: torch.Tensor) -> bool:
+    """The fused costs of a few sequences against rollout_cost (float32 rounding apart)."""
+    b, n = min(4, u.shape[1]), min(8, u.shape[2])
+    xs = x0[:b].unsqueeze(1).expand(b, n, x0.shape[-1])
+    ref = rollout_cost(system, xs, u[:, :b, :n], steps[:b].unsqueeze(1).expand(b, n), dt)
+    ok = bool(((j[:b, :n] - ref).abs() <= 1e-3 + 1e-3 * ref.abs()).all())
+    if not ok:
+        _FUSED_BROKEN.add(type(system))
+        warnings.warn(f"the MPC's fused rollout of {type(system).__name__} disagrees with its dynamics or l: "
+                      "using the generic one", RuntimeWarning, stacklevel=3)
+    return ok
+
+
+class _FusedSampler:
+    """The samples of every iteration of one :func:`optimize` call on a fused rollout.
+
+    The noise is one draw ``[H, m, P, N]`` (P = max(B, R) rows) per call, not one per iteration: state b
+    perturbs its nominal at iteration i with row ``(b + i) mod P``. For each state the R rows of its R
+    iterations are distinct (P >= R), so what Alg. 1 draws for one state (N sequences of H x m i.i.d.
+    perturbations per iteration, independent of every earlier iteration of that state) is what it gets: the
+    same law as fresh draws, so each label has the same distribution. Within an iteration the states use
+    distinct rows too. What is shared is a row between two *different* states at two different iterations
+    (state b at iteration i and state b + 1 at iteration i - 1), whose optimisations never meet. This
+    draws R times fewer normals, most of the MPC's time on a CPU. ``_REUSE = False`` draws P = B fresh
+    rows every iteration instead (for m = 1 the old draws, number for number).
+    """
+
+    _threads: tuple[int, ThreadPoolExecutor] | None = None
+
+    def __init__(self, nom: torch.Tensor, cfg: MPCConfig, std: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
+                 noise: NoiseSource, iterations: int) -> None:
+        h, b, m = nom.shape
+        self.cfg, self.noise = cfg, noise
+        self.reuse = _REUSE
+        self.rows = max(b, iterations) if self.reuse else b
+        self.shape = (h, m, self.rows, cfg.samples)
+        self.pool = noise.fill(self.shape, cfg.perturbation, nom.dtype, nom.device) if self.reuse else None
+        self.u = torch.empty((h, m, b, cfg.samples), dtype=nom.dtype, device=nom.device)
+        self.bounds = list(zip(std.tolist(), lo.tolist(), hi.tolist(), strict=True))
+
+    def iteration(self, fused: Callable, system: System, x0: torch.Tensor, steps: torch.Tensor, k_min: int,
+                  nom: torch.Tensor, it: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Samples ``[H, B, N, m]`` (a view of ``[H, m, B, N]``) around ``nom [H, B, m]`` and their costs."""
+        h, b, m = nom.shape
+        u = self.u
+        if self.reuse:
+            pool, start = self.pool, it % self.rows
+        else:
+            pool, start = self.noise.fill(self.shape, self.cfg.perturbation, nom.dtype, nom.device), 0
+        nom_t = nom.permute(0, 2, 1).unsqueeze(-1).contiguous()  # [H, m, B, 1]
+        blocks = self._blocks(b, x0.device)
+        if len(blocks) == 1:
+            j = self._block(fused, system, x0, steps, k_min, nom_t, pool, start, 0, b)
+        else:
+            n_threads = torch.get_num_threads()
+            if _FusedSampler._threads is None or _FusedSampler._threads[0] != n_threads:
+                _FusedSampler._threads = (n_threads, ThreadPoolExecutor(n_threads))
+            parts = _FusedSampler._threads[1].map(
+                lambda r: self._block(fused, system, x0, steps, k_min, nom_t, pool, start, *r), blocks)
+            j = torch.cat(list(parts))
+        return u.permute(0, 2, 3, 1), j
+
+    def _blocks(self, b: int, device: torch.device) -> list[tuple[int, int]]:
+        """One block, or (CPU, two or more threads) blocks of states below torch's grain size, which run
+        without OpenMP on Python threads (an op releases the GIL): OpenMP's barriers on ops this small gain
+        little and stall whenever a neighbour's job holds the other core. Every op is elementwise per state
+        and sample, so the costs are the same numbers either way."""
+        if device.type != "cpu" or torch.get_num_threads() < 2:
+            return [(0, b)]
+        per = max(1, (32768 - 1) // self.cfg.samples)
+        k = max(2, -(-b // per))
+        return [(i * b // k, (i + 1) * b // k) for i in range(k) if (i + 1) * b // k > i * b // k]
+
+    def _block(self, fused: Callable, system: System, x0: torch.Tensor, steps: torch.Tensor, k_min: int,
+               nom_t: torch.Tensor, pool: torch.Tensor, start: int, b0: int, b1: int) -> torch.Tensor:
+        """The costs ``[b1 - b0, N]`` of states b0..b1-1, perturbing each step just before it is integrated."""
+        u, rows, bounds = self.u[:, :, b0:b1], self.rows, self.bounds
+        lo_r = (start + b0) % rows  # the pool row of state b0
+        nb = b1 - b0
+        first = min(nb, rows - lo_r)  # states b0.. use rows lo_r.., the rest rows 0..
+
+        def perturb_step(k: int) -> None:
+            # one component at a time with scalar std and bounds: the vectorised kernels (a broadcast tensor
+            # std or bound makes add and clamp several times slower); in cache, one step at a time
+            for i, (sd, low, high) in enumerate(bounds):
+                src, dst, nk = pool[k, i], u[k, i], nom_t[k, i, b0:b1]
+                torch.add(nk[:first], src[lo_r:lo_r + first], alpha=sd, out=dst[:first])
+                if first < nb:
+                    torch.add(nk[first:], src[:nb - first], alpha=sd, out=dst[first:])
+                dst.clamp_(low, high)
+            u[k, :, :, 0] = nom_t[k, :, b0:b1, 0]  # sample 0 is the nominal (Remark 1)
+
+        return fused(system, x0[b0:b1], u, steps[b0:b1], k_min, self.cfg.dt, perturb_step)
 
 
 def optimize(
@@ -153,12 +291,24 @@ def optimize(
             return terminal(xe.reshape(-1, xe.shape[-1])).reshape(xe.shape[:-1])
     rows = torch.arange(b, device=nominal.device)
     noise = NoiseSource(generator)
-    for _ in range(iterations):
-        u = perturb(nom, cfg, std, lo, hi, noise)
-        j = rollout_cost(system, xs, u, ks, cfg.dt, term, cfg.integrator)
+    fused = _fused_rollout(system, cfg, terminal)
+    sampler = _FusedSampler(nom, cfg, std, lo, hi, noise, iterations) if fused is not None else None
+    k_min = int(steps.min()) if b else 0
+    for it in range(iterations):
+        u = j = None
+        if sampler is not None:
+            u, j = sampler.iteration(fused, system, x0, steps, k_min, nom, it)
+            if it == 0 and not _check_fused(system, x0, u, steps, cfg.dt, j):
+                sampler, u = None, None
+        if u is None:
+            u = perturb(nom, cfg, std, lo, hi, noise)
+            j = rollout_cost(system, xs, u, ks, cfg.dt, term, cfg.integrator)
         j_top, idx = (s * j).max(1)
         j_top = s * j_top
-        u_top = u[:, rows, idx]
+        if sampler is not None:  # u is a view of [H, m, B, N]: gather along N there
+            u_top = sampler.u.gather(3, idx.view(1, 1, b, 1).expand(h, m, b, 1))[..., 0].permute(0, 2, 1)
+        else:
+            u_top = u[:, rows, idx]
         better = s * j_top > s * best_j
         best_j = torch.where(better, j_top, best_j)
         best_u = torch.where(better[None, :, None], u_top, best_u)
