@@ -111,7 +111,9 @@ class TrainConfig:
     lr: PosFloat = 2e-5  # Adam learning rate of pretrain and curriculum
     loss: Literal["l1", "l2"] = "l1"  # data loss: l1 (reference) | l2
     time_margin: NonNeg = 0.1  # PDE times reach (1 + margin) x the window below T, as the reference
-    micro_batches: PosInt = 1  # split each step's points into this many chunks (gradient accumulation)
+    # split each step's points into this many chunks (gradient accumulation); auto: as many as keep each
+    # chunk's [points, width] activations under 2M elements (8 MB: past that a step slows by up to 2x)
+    micro_batches: PosInt | Literal["auto"] = "auto"
     checkpoint_every: PosInt = 500  # steps between resumable checkpoints
     log_every: PosInt = 50  # steps between metrics-log lines
 

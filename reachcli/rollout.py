@@ -27,11 +27,11 @@ def step(system: System, x: torch.Tensor, u: torch.Tensor, dt: float, method: st
         return system.wrap_state(x + dt * system.dynamics(x, u))
     if method != "rk4":
         raise ValueError(f"unknown integrator {method!r} (expected one of {INTEGRATORS})")
-    k1 = system.dynamics(x, u)
-    k2 = system.dynamics(x + 0.5 * dt * k1, u)
-    k3 = system.dynamics(x + 0.5 * dt * k2, u)
-    k4 = system.dynamics(x + dt * k3, u)
-    return system.wrap_state(x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4))
+    k1 = system.dynamics(x, u)  # x + a k as one add with alpha: half the passes over the states
+    k2 = system.dynamics(torch.add(x, k1, alpha=0.5 * dt), u)
+    k3 = system.dynamics(torch.add(x, k2, alpha=0.5 * dt), u)
+    k4 = system.dynamics(torch.add(x, k3, alpha=dt), u)
+    return system.wrap_state(torch.add(x, torch.add(k1 + k4, k2 + k3, alpha=2.0), alpha=dt / 6))
 
 
 def clip_to_box(system: System, x: torch.Tensor) -> torch.Tensor:
@@ -63,8 +63,11 @@ def policy_rollout(system: System, vf, x0: torch.Tensor, t0: float, dt: float, m
     cost = system.boundary(x)
     finite = torch.isfinite(x).all(-1) & torch.isfinite(cost)
     path = [x] if keep_path else None
-    for k in range(steps_to_end(float(system.horizon), t0, dt)):
-        x = policy_step(system, vf, t0 + k * dt, x, dt, method)
+    n_steps = steps_to_end(float(system.horizon), t0, dt)
+    stepper = getattr(vf, "policy_stepper", None)  # a network's compiled step, for big float32 rollouts
+    fast = stepper(dt, method, x0.shape[0] * n_steps) if stepper is not None and x0.dtype == torch.float32 else None
+    for k in range(n_steps):
+        x = fast(t0 + k * dt, x) if fast is not None else policy_step(system, vf, t0 + k * dt, x, dt, method)
         lx = system.boundary(x)
         finite &= torch.isfinite(x).all(-1) & torch.isfinite(lx)
         cost = torch.minimum(cost, lx)

@@ -26,7 +26,7 @@ from reachcli.artifacts import LabelSet
 from reachcli.checkpoint import TrainState, save_checkpoint
 from reachcli.config import Config
 from reachcli.errors import ReachError
-from reachcli.model import ValueNetwork
+from reachcli.model import ValueNetwork, micro_batches
 from reachcli.pipeline import stage_digest
 from reachcli.progress import bar
 from systems.base import System
@@ -156,23 +156,24 @@ def train_step(model: ValueNetwork, opt: torch.optim.Optimizer, config: Config, 
     phase = state.phase
     use_pde = phase != "pretrain"
     use_data = labels is not None and (phase != "curriculum" or config.curriculum.use_data)
-    k = max(1, tc.micro_batches)
     batch = labels.sample(tc.data_points, -math.inf if phase == "pretrain" else t_lo, g) if use_data else None
     if batch is None and not use_pde:
         raise ReachError("pretrain: the label set is empty")
     n_pde = config.finetune.pde_points if phase == "finetune" and config.finetune.pde_points > 0 else tc.pde_points
     pde_pts = sample_pde(system, n_pde, t_lo, tc.time_margin, g, device) if use_pde else None
+    k_pde, k_data = (micro_batches(tc.micro_batches, n, config.model.width, device)
+                     for n in (n_pde, 0 if batch is None else batch[0].shape[0]))
     g_pde = [torch.zeros_like(p) for p in params]
     g_data = [torch.zeros_like(p) for p in params]
     totals = torch.zeros(4, dtype=torch.float64, device=device)  # pde, data, fp, a held signal
-    for w, (t_p, x_p) in _pieces(pde_pts, k) if pde_pts is not None else []:
+    for w, (t_p, x_p) in _pieces(pde_pts, k_pde) if pde_pts is not None else []:
         v, dvdt, dvdx = model.value_and_grads(t_p, x_p)
         lp = losses.pde_loss(losses.pde_residual(system, x_p, v, dvdt, dvdx)) * w
         for acc, gr in zip(g_pde, torch.autograd.grad(lp, params, allow_unused=True), strict=True):
             if gr is not None:
                 acc.add_(gr)
         totals[0] += lp.detach()
-    for w, (t_d, x_d, y_d) in _pieces(batch, k) if batch is not None else []:
+    for w, (t_d, x_d, y_d) in _pieces(batch, k_data) if batch is not None else []:
         v_d = model(t_d, x_d)
         if phase == "finetune":
             ld = losses.finetune_loss(system, v_d, y_d, config.finetune.lambda_fp, tc.loss) * w

@@ -9,9 +9,13 @@ Interpolation on a grid wraps the system's angles (periodic axes) and clamps the
 from __future__ import annotations
 
 import math
+import os
+import sys
 
 import torch
 
+from reachcli.model import INFERENCE_ELEMENTS
+from reachcli.rollout import clip_to_box, step
 from systems.base import System
 
 
@@ -121,29 +125,106 @@ class GridValueFunction(ValueFunction):
 
 
 class NetworkValueFunction(ValueFunction):
-    """A trained V_theta: values, gradients (the network's written-out input gradient), in chunks of states."""
+    """A trained V_theta: values, gradients (the network's written-out input gradient), in chunks of states.
 
-    def __init__(self, model, chunk: int = 65536, attrs: dict | None = None) -> None:
+    Queries run without autograd in chunks of ``chunk`` states (default: ``INFERENCE_ELEMENTS / width``, 4,096
+    states for 128 wide, so that each layer's activations stay in the caches: a verify policy step on 75,683
+    states was 1.3-1.5x slower in chunks of 16K-65K states).
+    ``safe_control`` takes the control chunk by chunk from the gradient alone (no value, no last sine).
+    """
+
+    def __init__(self, model, chunk: int | None = None, attrs: dict | None = None) -> None:
         self.model = model
         self.system = model.system
-        self.chunk = chunk
+        self.chunk = chunk or max(256, INFERENCE_ELEMENTS // model.cfg.width)
         self.device = model.x_mid.device
         self.attrs = attrs or {}
 
-    def _chunks(self, fn, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    def _chunks(self, fn, t: torch.Tensor, x: torch.Tensor):
         t, x = self._check(t, x, self.system.state_dim)
         t, x = t.to(torch.float32), x.to(torch.float32)
         outs = [fn(t[i:i + self.chunk], x[i:i + self.chunk]) for i in range(0, x.shape[0], self.chunk)]
-        return torch.cat(outs) if outs else fn(t, x)
+        if not outs:
+            return fn(t, x)
+        if isinstance(outs[0], tuple):
+            return tuple(torch.cat(parts) for parts in zip(*outs, strict=True))
+        return torch.cat(outs)
 
     def value(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
             return self._chunks(lambda a, b: self.model(a, b), t, x)
 
     def gradient(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        return self._chunks(lambda a, b: self.model.value_and_grads(a, b, create_graph=False)[2].detach(), t, x)
+        return self._chunks(self.model.input_gradient, t, x)
 
     def value_and_gradient(self, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        t, x = self._check(t, x, self.system.state_dim)
-        v, _, g = self.model.value_and_grads(t.to(torch.float32), x.to(torch.float32), create_graph=False)
-        return v.detach(), g.detach()
+        def both(a, b):
+            v, _, g = self.model.value_and_grads(a, b, create_graph=False)
+            return v, g
+
+        return self._chunks(both, t, x)
+
+    def safe_control(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Eq. 6 from the network's gradient, chunk by chunk (the base class's result, in fewer passes)."""
+        x = torch.as_tensor(x, device=self.device)
+        t, x32 = self._check(t, x, self.system.state_dim)
+        t, x32 = t.to(torch.float32), x32.to(torch.float32)
+        outs = [self.system.optimal_control(x32[i:i + self.chunk], self.model.input_gradient(t[i:i + self.chunk],
+                                                                                            x32[i:i + self.chunk]))
+                for i in range(0, x32.shape[0], self.chunk)]
+        return torch.cat(outs) if outs else self.system.optimal_control(x32, self.model.input_gradient(t, x32))
+
+    def policy_stepper(self, dt: float, method: str, work: int):
+        """``step(t, x)``: one step of the safe policy (as :func:`reachcli.rollout.policy_step`) as a
+        ``torch.compile``-d program per chunk, for a rollout of ``work`` = states x steps at least
+        :data:`COMPILE_WORK` on a CPU; None otherwise (or with ``REACH_NO_COMPILE=1``), the eager step then.
+
+        The compiled chunk fuses the policy's and the dynamics' elementwise passes (1.7x faster per chunk, one
+        thread); compiling costs 10-40 s, once per process and rollout setting. The last chunk is padded to the
+        full chunk so that one shape is compiled. Where compiling fails the step says so once and stays eager.
+        """
+        if work < COMPILE_WORK or self.device.type != "cpu" or os.environ.get("REACH_NO_COMPILE") == "1":
+            return None
+        key = (float(dt), method)
+        cache = self.__dict__.setdefault("_steppers", {})
+        if key not in cache:
+            system, model = self.system, self.model
+
+            def chunk_step(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+                xc = clip_to_box(system, x)
+                u = system.optimal_control(xc, model.input_gradient(t, xc))
+                return step(system, x, system.clamp_control(x, u.to(x.dtype)), dt, method)
+
+            cache[key] = _Compiled(torch.compile(chunk_step, dynamic=False), chunk_step, self.chunk)
+        return cache[key]
+
+
+COMPILE_WORK = 2_000_000  # states x steps of a rollout from which its policy step is compiled (verify: 7.6M a round)
+
+
+class _Compiled:
+    """A compiled chunk function with its eager twin, applied chunk by chunk (the last one padded)."""
+
+    def __init__(self, compiled, eager, chunk: int) -> None:
+        self.compiled, self.eager, self.chunk, self.failed = compiled, eager, chunk, False
+
+    def _one(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        if not self.failed:
+            try:
+                return self.compiled(t, x)
+            except Exception as e:  # noqa: BLE001 - any compiler failure: the eager step gives the same numbers
+                self.failed = True
+                print(f"reach: torch.compile of the policy step failed ({type(e).__name__}); running it eagerly",
+                      file=sys.stderr)
+        return self.eager(t, x)
+
+    def __call__(self, t: float, x: torch.Tensor) -> torch.Tensor:
+        x = x.to(torch.float32)
+        outs = []
+        for i in range(0, x.shape[0], self.chunk):
+            xi = x[i:i + self.chunk]
+            n = xi.shape[0]
+            if n < self.chunk:  # pad with copies of its first state: one compiled shape
+                xi = torch.cat([xi, xi[:1].expand(self.chunk - n, -1)])
+            outs.append(self._one(torch.full((xi.shape[0],), t, dtype=x.dtype, device=x.device), xi)[:n])
+        return torch.cat(outs) if outs else x

@@ -112,3 +112,103 @@ def test_dropped_inputs_leave_only_the_failure_functions_gradient():
         torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-9)
     with pytest.raises(ValueError, match=r"model.drop_inputs: \['zz'\] are not states of quadrotor"):
         ValueNetwork(s, ModelConfig(drop_inputs=["zz"]))
+
+
+# ---- the fast paths (training's written-out backward, inference without autograd) against the reference ----
+def _quadrotor_net(width=48, dtype=torch.float32):
+    from systems import get_system
+
+    s = get_system("quadrotor")
+    torch.manual_seed(4)
+    cfg = ModelConfig(width=width, hidden_layers=3, omega=5.0, output_scale=10.0, drop_inputs=["pz", "vz"])
+    return s, ValueNetwork(s, cfg).to(dtype)
+
+
+def test_written_out_backward_passes_gradcheck():
+    from reachcli.model import _omega, _sine_params, _SineInputGrad, sine_mlp
+
+    for layers in (0, 2):
+        torch.manual_seed(layers)
+        mlp = sine_mlp(5, ModelConfig(width=7, hidden_layers=layers, omega=3.0)).double()
+        f = torch.randn(6, 5, dtype=torch.float64, requires_grad=True)
+        omega = _omega(mlp)
+        assert torch.autograd.gradcheck(lambda f, *p, w=omega: _SineInputGrad.apply(f, w, *p),
+                                        (f, *_sine_params(mlp)))
+
+
+def test_inference_paths_equal_the_reference():
+    """value_and_grads(create_graph=False), input_gradient and the no-grad forward run without autograd, in
+    fewer passes (fused omega and bias, cosines in place, the output weight folded in): autograd's numbers."""
+    for s, m in ((Drone2D(), net(Drone2D(), width=24, layers=3)), _quadrotor_net(dtype=torch.float64)):
+        g = torch.Generator().manual_seed(7)
+        x = s.sample_states(64, g, dtype=torch.float64)
+        t = torch.rand(64, generator=g, dtype=torch.float64) * s.horizon
+        ref = m.value_and_grads_autograd(t, x, create_graph=False)
+        fast = m.value_and_grads(t, x, create_graph=False)
+        for a, b in zip(fast, ref, strict=True):
+            assert not a.requires_grad
+            torch.testing.assert_close(a, b.detach(), atol=1e-10, rtol=1e-9)
+        torch.testing.assert_close(m.input_gradient(t, x), ref[2].detach(), atol=1e-10, rtol=1e-9)
+        with torch.no_grad():
+            nograd = m(t, x)
+        torch.testing.assert_close(nograd, m(t, x).detach(), atol=1e-12, rtol=1e-12)
+
+
+def test_network_safe_control_and_rollout_costs_equal_the_reference_path():
+    """The network value function's chunked, autograd-free policy gives the reference's (autograd's gradient
+    through the base class's Eq. 6) controls and short-rollout costs, float32 as verification runs it."""
+    from reachcli.rollout import policy_rollout, rollout_costs
+    from reachcli.valuefn import ValueFunction
+
+    class Reference(ValueFunction):
+        def __init__(self, model):
+            self.model, self.system, self.device = model, model.system, model.x_mid.device
+
+        def gradient(self, t, x):
+            return self.model.value_and_grads_autograd(t.float(), x.float(), create_graph=False)[2].detach()
+
+    s, m = _quadrotor_net()
+    fast, ref = NetworkValueFunction(m, chunk=50), Reference(m)
+    assert NetworkValueFunction(m).chunk == 2**19 // 48
+    g = torch.Generator().manual_seed(8)
+    x = s.sample_states(300, g, verify=True)
+    t = torch.rand(300, generator=g)
+    torch.testing.assert_close(fast.gradient(t, x), ref.gradient(t, x), atol=1e-4, rtol=1e-4)
+    v, dv = fast.value_and_gradient(t, x)
+    torch.testing.assert_close(v, m(t, x).detach(), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(dv, ref.gradient(t, x), atol=1e-4, rtol=1e-4)
+    gains = s.control_gains(x, ref.gradient(t, x))
+    clear = gains.abs() > 1e-3  # off the switching surface, where a rounding cannot flip the bang-bang control
+    assert bool(clear.float().mean() > 0.95)
+    torch.testing.assert_close(fast.safe_control(t, x)[clear], ref.safe_control(t, x)[clear], atol=0, rtol=0)
+    for method in ("euler", "rk4"):
+        a, _ = policy_rollout(s, fast, x, 0.9, 0.02, method)
+        b, _ = policy_rollout(s, ref, x, 0.9, 0.02, method)
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(rollout_costs(s, fast, x, 0.25, chunk=128, method="rk4"),
+                               rollout_costs(s, ref, x, 0.25, chunk=300, method="rk4"), atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.slow
+def test_compiled_policy_step_equals_the_eager_one(monkeypatch):
+    """Big rollouts compile the network's policy step (chunk by chunk, the last one padded): the eager step's
+    states within float rounding; small ones stay eager; REACH_NO_COMPILE=1 turns it off."""
+    from reachcli import valuefn
+    from reachcli.rollout import policy_rollout, policy_step
+
+    s, m = _quadrotor_net()
+    vf = NetworkValueFunction(m, chunk=128)
+    assert vf.policy_stepper(0.02, "rk4", valuefn.COMPILE_WORK - 1) is None
+    monkeypatch.setenv("REACH_NO_COMPILE", "1")
+    assert vf.policy_stepper(0.02, "rk4", valuefn.COMPILE_WORK) is None
+    monkeypatch.delenv("REACH_NO_COMPILE")
+    fast = vf.policy_stepper(0.02, "rk4", valuefn.COMPILE_WORK)
+    x = s.sample_states(300, torch.Generator().manual_seed(9), verify=True)
+    for t in (0.0, 0.5):
+        torch.testing.assert_close(fast(t, x), policy_step(s, vf, t, x, 0.02, "rk4"), atol=1e-5, rtol=1e-5)
+    assert not fast.failed and vf.policy_stepper(0.02, "rk4", valuefn.COMPILE_WORK) is fast  # compiled once
+    monkeypatch.setattr(valuefn, "COMPILE_WORK", 0)
+    a, _ = policy_rollout(s, vf, x, 0.9, 0.02, "rk4")
+    monkeypatch.setenv("REACH_NO_COMPILE", "1")
+    b, _ = policy_rollout(s, vf, x, 0.9, 0.02, "rk4")
+    torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)

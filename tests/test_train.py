@@ -292,3 +292,54 @@ def test_resume_ignores_settings_that_do_not_change_training(tmp_path, labels):
                           tmp_path / "q.pt")
     assert out.exists() and not (tmp_path / "q.pt.partial").exists()
     assert load_checkpoint(out)["step"] == 5
+
+
+class _Recorder:
+    """An optimiser that keeps the gradients a step hands it (and changes nothing)."""
+
+    def __init__(self):
+        self.grads = None
+
+    def step(self):
+        self.grads = [p.grad.clone() for p in self.params]
+
+    def zero_grad(self, set_to_none=True):
+        for p in self.params:
+            p.grad = None
+
+
+def test_auto_micro_batches_give_the_one_batch_step(monkeypatch, labels):
+    """micro_batches = auto (the default) cuts a step's points into pieces of at most AUTO_ELEMENTS activations:
+    the same losses, lambda and gradients as one batch, within float rounding; an explicit count still wins."""
+    from reachcli import model as model_mod
+    from reachcli.artifacts import read_labels
+
+    assert smoke().train.micro_batches == "auto"
+    assert model_mod.micro_batches("auto", 65000, 512) == 16 and model_mod.micro_batches("auto", 8000, 128) == 1
+    assert model_mod.micro_batches(3, 65000, 512) == 3 and model_mod.micro_batches("auto", 65000, 512, "cuda") == 1
+    with pytest.raises(ReachError, match=r"train.micro_batches' must be >= 1, got 0"):
+        smoke("train.micro_batches=0")
+    monkeypatch.setattr(model_mod, "AUTO_ELEMENTS", 32 * 100)  # smoke: width 32, so 100 points a piece
+    cfg_auto, cfg_one = smoke("train.pde_points=1000", "train.data_points=250"), smoke(
+        "train.pde_points=1000", "train.data_points=250", "train.micro_batches=1")
+    seen = []
+    real = model_mod.ValueNetwork.value_and_grads
+    monkeypatch.setattr(model_mod.ValueNetwork, "value_and_grads",
+                        lambda self, t, x, create_graph=True: (seen.append(len(t)), real(self, t, x, create_graph))[1])
+    system = stages.build_system(cfg_one)
+    lab = train.Labels(read_labels(labels, system), "cpu")
+    out = []
+    for cfg in (cfg_one, cfg_auto):
+        torch.manual_seed(0)
+        model = build_model(system, cfg.model, "cpu")
+        opt = _Recorder()
+        opt.params = list(model.parameters())
+        res = train.train_step(model, opt, cfg, TrainState(phase="curriculum"), lab, 0.6,
+                               torch.Generator().manual_seed(3))
+        out.append((res, opt.grads))
+    assert seen == [1000] + [100] * 10
+    (r1, g1), (r2, g2) = out
+    for key in ("loss", "pde", "data", "lam"):
+        assert getattr(r2, key) == pytest.approx(getattr(r1, key), rel=1e-5), key
+    for a, b in zip(g1, g2, strict=True):
+        torch.testing.assert_close(b, a, atol=1e-6, rtol=1e-4)
