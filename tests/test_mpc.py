@@ -391,7 +391,7 @@ def test_quadrotor_labels_are_costs_of_their_controls():
 
 @pytest.mark.parametrize("system", [Drone2D(), Quadrotor()], ids=["drone2d", "quadrotor"])
 def test_labels_do_not_depend_on_the_thread_count(system):
-    """Two threads run the fused rollout in blocks of states on two threads and the noise streams side by side:
+    """Two threads split the fused rollout's elementwise ops (OpenMP) and fill the noise streams side by side:
     the same numbers as one thread. The same seed gives the same labels."""
     cfg = MPCConfig(num_states=700, batch_size=700, samples=100, iterations=2, horizon=0.3)
     threads = torch.get_num_threads()

@@ -195,8 +195,6 @@ class _FusedSampler:
     rows every iteration instead (for m = 1 the old draws, number for number).
     """
 
-    _threads: tuple[int, ThreadPoolExecutor] | None = None
-
     def __init__(self, nom: torch.Tensor, cfg: MPCConfig, std: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
                  noise: NoiseSource, iterations: int) -> None:
         h, b, m = nom.shape
@@ -218,28 +216,8 @@ class _FusedSampler:
         else:
             pool, start = self.noise.fill(self.shape, self.cfg.perturbation, nom.dtype, nom.device), 0
         nom_t = nom.permute(0, 2, 1).unsqueeze(-1).contiguous()  # [H, m, B, 1]
-        blocks = self._blocks(b, x0.device)
-        if len(blocks) == 1:
-            j = self._block(fused, system, x0, steps, k_min, nom_t, pool, start, 0, b)
-        else:
-            n_threads = torch.get_num_threads()
-            if _FusedSampler._threads is None or _FusedSampler._threads[0] != n_threads:
-                _FusedSampler._threads = (n_threads, ThreadPoolExecutor(n_threads))
-            parts = _FusedSampler._threads[1].map(
-                lambda r: self._block(fused, system, x0, steps, k_min, nom_t, pool, start, *r), blocks)
-            j = torch.cat(list(parts))
+        j = self._block(fused, system, x0, steps, k_min, nom_t, pool, start, 0, b)
         return u.permute(0, 2, 3, 1), j
-
-    def _blocks(self, b: int, device: torch.device) -> list[tuple[int, int]]:
-        """One block, or (CPU, two or more threads) blocks of states below torch's grain size, which run
-        without OpenMP on Python threads (an op releases the GIL): OpenMP's barriers on ops this small gain
-        little and stall whenever a neighbour's job holds the other core. Every op is elementwise per state
-        and sample, so the costs are the same numbers either way."""
-        if device.type != "cpu" or torch.get_num_threads() < 2:
-            return [(0, b)]
-        per = max(1, (32768 - 1) // self.cfg.samples)
-        k = max(2, -(-b // per))
-        return [(i * b // k, (i + 1) * b // k) for i in range(k) if (i + 1) * b // k > i * b // k]
 
     def _block(self, fused: Callable, system: System, x0: torch.Tensor, steps: torch.Tensor, k_min: int,
                nom_t: torch.Tensor, pool: torch.Tensor, start: int, b0: int, b1: int) -> torch.Tensor:
