@@ -120,10 +120,11 @@ def plot_slice(system: System, vf, out: str | Path, xdim: str, ydim: str, spec: 
     return _save(fig, out)
 
 
-def plot_training(metrics: list[str | Path], out: str | Path) -> Path:
-    """Losses, lambda and the window over the steps of each phase's metrics log."""
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4.0), constrained_layout=True)
-    offset = 0
+def training_series(metrics: list[str | Path]) -> list[tuple[str, np.ndarray, list[dict], bool]]:
+    """``(phase, step on one axis, records, first log of its phase)`` per metrics log, in order: each phase
+    starts where the last ended, and consecutive logs of one phase (a curriculum run as cluster segments,
+    whose steps go on from segment to segment) share its start."""
+    out, base, end, last, seen = [], 0, 0, None, set()
     for path in metrics:
         path = Path(path)
         if not path.exists():
@@ -132,13 +133,30 @@ def plot_training(metrics: list[str | Path], out: str | Path) -> Path:
         if not recs:
             continue
         phase = recs[0]["phase"]
-        step = np.array([r["step"] for r in recs]) + offset
-        axes[0].semilogy(step, _positive(recs, "data"), label=f"{phase}: data")
+        if phase != last:
+            base, last = end, phase
+        step = np.array([r["step"] for r in recs]) + base
+        out.append((phase, step, recs, phase not in seen))
+        seen.add(phase)
+        end = int(step[-1])
+    return out
+
+
+def plot_training(metrics: list[str | Path], out: str | Path) -> Path:
+    """Losses, lambda and the window over the steps of each phase's metrics log (one line colour per phase)."""
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.0), constrained_layout=True)
+    colors: dict[str, str] = {}
+    for phase, step, recs, first in training_series(metrics):
+        c = colors.setdefault(phase, f"C{len(colors)}")
+
+        def name(text: str, first: bool = first) -> str:
+            return text if first else "_" + text  # one legend entry per phase
+
+        axes[0].semilogy(step, _positive(recs, "data"), color=c, label=name(f"{phase}: data"))
         if phase != "pretrain":
-            axes[0].semilogy(step, _positive(recs, "pde"), ls="--", label=f"{phase}: PDE residual")
-            axes[1].semilogy(step, [r["lam"] for r in recs], label=phase)
-        axes[2].plot(step, [r["window"] for r in recs], label=phase)
-        offset = int(step[-1])
+            axes[0].semilogy(step, _positive(recs, "pde"), ls="--", color=c, label=name(f"{phase}: PDE residual"))
+            axes[1].semilogy(step, [r["lam"] for r in recs], color=c, label=name(phase))
+        axes[2].plot(step, [r["window"] for r in recs], color=c, label=name(phase))
     axes[0].set_title("losses (means)")
     axes[1].set_title("lambda")
     axes[2].set_title("window start t [s]")

@@ -302,3 +302,21 @@ def test_several_gpus_run_training_and_verify_as_torchrun_ranks(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "16 job scripts; submit them with bash" in r.stdout
     assert (tmp_path / "scripts" / "submit.sh").stat().st_mode & stat.S_IXUSR
+
+
+def test_the_training_plot_joins_the_curriculum_segments(tmp_path):
+    """A curriculum run as segments logs each to its own file, its steps going on; the plot's axis puts them after
+    pretrain in one run of steps, and the finetune after the last segment."""
+    from reachcli.plots import training_series
+
+    def log(name, phase, steps):
+        (tmp_path / name).write_text("".join(json.dumps({"phase": phase, "step": s, "data": 1.0, "pde": 1.0,
+                                                         "lam": 1.0, "window": 0.0}) + "\n" for s in steps))
+        return tmp_path / name
+
+    files = [log("pretrain.metrics.jsonl", "pretrain", [10, 20]), log("curriculum.seg1.metrics.jsonl", "curriculum",
+             [5, 10]), log("curriculum.seg2.metrics.jsonl", "curriculum", [15, 20]),
+             log("curriculum.metrics.jsonl", "curriculum", [25, 30]), log("finetune.metrics.jsonl", "finetune", [5])]
+    series = training_series(files)
+    assert [list(step) for _, step, _, _ in series] == [[10, 20], [25, 30], [35, 40], [45, 50], [55]]
+    assert [first for *_, first in series] == [True, True, False, False, True]

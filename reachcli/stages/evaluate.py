@@ -142,6 +142,10 @@ def plot(config: Config, model_path: str | Path, folder: str | Path, xdim: str |
         written.append(plots.plot_slice(system, vf, folder / f"slice_{tag}.png", xdim, ydim, spec, delta, truth, lab,
                                         title=title, t=t, rollouts=rollouts, rollout_dt=vc.dt,
                                         integrator=vc.integrator))
-    logs = [metrics_path(Path(model_path).with_name(output(phase))) for phase in TRAINING]
+    folder_of = Path(model_path).parent
+    segments = sorted(folder_of.glob("curriculum.seg*.metrics.jsonl"),  # a curriculum run as cluster segments
+                      key=lambda q: int("".join(ch for ch in q.name.split(".")[1] if ch.isdigit()) or 0))
+    logs = [log for phase in TRAINING
+            for log in ([*segments] if phase == "curriculum" else []) + [metrics_path(folder_of / output(phase))]]
     written.append(plots.plot_training(logs, folder / "training.png"))
     return written
