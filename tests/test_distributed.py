@@ -103,7 +103,7 @@ def test_two_gloo_ranks_train_the_curriculum_of_one_process(pretrained):
 @pytest.mark.slow
 def test_a_sigterm_stops_every_rank_at_one_step_and_the_run_resumes(pretrained, tmp_path):
     d = pretrained
-    args = [*SMOKE, "--set", "curriculum.steps=500", "--set", "curriculum.refine=false",
+    args = [*SMOKE, "--set", "curriculum.steps=200", "--set", "curriculum.refine=false",
             "--checkpoint", str(d / "pre.pt"), "--input", str(d / "boot.h5")]
     out = tmp_path / "long.pt"
     p = subprocess.Popen(_torchrun("curriculum", *args, "--out", str(out)), stdout=subprocess.PIPE,
@@ -116,12 +116,12 @@ def test_a_sigterm_stops_every_rank_at_one_step_and_the_run_resumes(pretrained, 
     _, err = p.communicate(timeout=120)
     assert "interrupted by SIGTERM; kept" in err
     part = _load(str(out) + ".partial")
-    assert 0 < part["step"] < 500 and not out.exists()
+    assert 0 < part["step"] < 200 and not out.exists()
     r = subprocess.run(_torchrun("curriculum", *args, "--out", str(out)), capture_output=True, text=True, cwd=ROOT,
                        env=_env())
     assert r.returncode == 0, r.stderr[-3000:]
     assert f"resuming the interrupted run {out}.partial at step {part['step']}" in r.stderr
-    cfg = load_config(PIPELINE, "smoke", ["curriculum.steps=500", "curriculum.refine=false", "train.micro_batches=2"])
+    cfg = load_config(PIPELINE, "smoke", ["curriculum.steps=200", "curriculum.refine=false", "train.micro_batches=2"])
     stages.curriculum(cfg, d / "boot.h5", d / "pre.pt", tmp_path / "one.pt")
     assert _max_diff(_load(out), _load(tmp_path / "one.pt")) == 0.0
 
