@@ -77,6 +77,19 @@ def share(n: int, pieces: int = 1) -> list[slice]:
     return [slice(bounds[i], bounds[i + 1]) for i in range(r * pieces, (r + 1) * pieces)]
 
 
+def mine(count: int) -> range:
+    """This rank's contiguous share of ``count`` batches or chunks (all of them in one process)."""
+    sl = share(count)[0]
+    return range(sl.start, sl.stop)
+
+
+def on_main(work) -> None:
+    """``work()`` on rank 0 only (a write); every rank goes on once it is done."""
+    if is_main():
+        work()
+    barrier()
+
+
 def all_reduce_sum(tensors: Sequence[torch.Tensor]) -> list[torch.Tensor]:
     """The sums over ranks of ``tensors`` (one flat all-reduce per dtype); the tensors themselves outside
     torchrun."""

@@ -48,8 +48,8 @@ def _stats(stats: dict) -> str:
 
 
 class _Bar:
-    def __init__(self, description: str, total: float, progress: Progress | None, task, silent: bool = False) -> None:
-        self.description, self.total, self.silent = description, total, silent
+    def __init__(self, description: str, total: float, progress: Progress | None, task) -> None:
+        self.description, self.total = description, total
         self.progress, self.task = progress, task
         self.start = self.last = time.monotonic()
 
@@ -58,7 +58,7 @@ class _Bar:
             self.progress.update(self.task, completed=completed, stats=_stats(stats))
             return
         now = time.monotonic()
-        if self.silent or quiet() or now - self.last < log_every():
+        if quiet() or now - self.last < log_every():
             return
         self.last = now
         pct = 100.0 * completed / self.total if self.total else 100.0
@@ -68,12 +68,9 @@ class _Bar:
 
 @contextlib.contextmanager
 def bar(description: str, total: float, show: bool = True) -> Iterator[_Bar]:
-    """A progress bar with a stats column that wraps below it on a narrow terminal; lines in a log (none where
-    ``show`` is false: the ranks other than 0 of a data-parallel run)."""
-    if not show:
-        yield _Bar(description, total, None, None, silent=True)
-        return
-    if not enabled():
+    """A progress bar with a stats column that wraps below it on a narrow terminal; lines in a log (no live bar
+    where ``show`` is false: the ranks other than 0 of a data-parallel run, which do not update it)."""
+    if not show or not enabled():
         yield _Bar(description, total, None, None)
         return
     columns = [TextColumn("[bold]{task.description}", table_column=Column(no_wrap=True)), BarColumn(bar_width=12),

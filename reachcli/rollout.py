@@ -48,11 +48,18 @@ def steps_to_end(horizon: float, t0: float, dt: float) -> int:
     return int(round(k))
 
 
+def closed_loop_step(system: System, control: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], t: torch.Tensor,
+                     x: torch.Tensor, dt: float, method: str = "euler") -> torch.Tensor:
+    """One step of a feedback ``control(t, x)`` queried at the box-clipped state, clamped to the state's control
+    caps, with the true dynamics (the eager and the compiled policy step alike)."""
+    u = system.clamp_control(x, control(t, clip_to_box(system, x)).to(x.dtype))
+    return step(system, x, u, dt, method)
+
+
 def policy_step(system: System, vf, t: float, x: torch.Tensor, dt: float, method: str = "euler") -> torch.Tensor:
     """One step of the learned safe policy: the value function at the box-clipped state, the true dynamics."""
     tt = torch.full((x.shape[0],), t, dtype=x.dtype, device=x.device)
-    u = system.clamp_control(x, vf.safe_control(tt, clip_to_box(system, x)).to(x.dtype))
-    return step(system, x, u, dt, method)
+    return closed_loop_step(system, vf.safe_control, tt, x, dt, method)
 
 
 def policy_rollout(system: System, vf, x0: torch.Tensor, t0: float, dt: float, method: str = "euler",

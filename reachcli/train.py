@@ -222,8 +222,7 @@ class MetricsLog:
         files.write_text(path, "".join(ln + "\n" for ln in kept))
 
     def write(self, **rec) -> None:
-        if distributed.is_main():
-            files.append_line(self.path, json.dumps(rec))
+        files.append_line(self.path, json.dumps(rec))
 
 
 @contextlib.contextmanager

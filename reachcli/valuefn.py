@@ -15,7 +15,7 @@ import sys
 import torch
 
 from reachcli.model import INFERENCE_ELEMENTS
-from reachcli.rollout import clip_to_box, step
+from reachcli.rollout import closed_loop_step
 from systems.base import System
 
 
@@ -164,15 +164,13 @@ class NetworkValueFunction(ValueFunction):
 
         return self._chunks(both, t, x)
 
+    def _control(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Eq. 6 of one chunk from the gradient alone."""
+        return self.system.optimal_control(x, self.model.input_gradient(t, x))
+
     def safe_control(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Eq. 6 from the network's gradient, chunk by chunk (the base class's result, in fewer passes)."""
-        x = torch.as_tensor(x, device=self.device)
-        t, x32 = self._check(t, x, self.system.state_dim)
-        t, x32 = t.to(torch.float32), x32.to(torch.float32)
-        outs = [self.system.optimal_control(x32[i:i + self.chunk], self.model.input_gradient(t[i:i + self.chunk],
-                                                                                            x32[i:i + self.chunk]))
-                for i in range(0, x32.shape[0], self.chunk)]
-        return torch.cat(outs) if outs else self.system.optimal_control(x32, self.model.input_gradient(t, x32))
+        return self._chunks(self._control, t, x)
 
     def policy_stepper(self, dt: float, method: str, work: int):
         """``step(t, x)``: one step of the safe policy (as :func:`reachcli.rollout.policy_step`) as a
@@ -188,12 +186,8 @@ class NetworkValueFunction(ValueFunction):
         key = (float(dt), method)
         cache = self.__dict__.setdefault("_steppers", {})
         if key not in cache:
-            system, model = self.system, self.model
-
             def chunk_step(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-                xc = clip_to_box(system, x)
-                u = system.optimal_control(xc, model.input_gradient(t, xc))
-                return step(system, x, system.clamp_control(x, u.to(x.dtype)), dt, method)
+                return closed_loop_step(self.system, self._control, t, x, dt, method)
 
             cache[key] = _Compiled(torch.compile(chunk_step, dynamic=False), chunk_step, self.chunk)
         return cache[key]

@@ -114,12 +114,6 @@ def as_streams(g, device) -> Streams:
     return g if isinstance(g, Streams) else Streams(g.initial_seed(), device)
 
 
-def _mine(count: int) -> range:
-    """This rank's contiguous share of ``count`` chunks (all of them in one process)."""
-    k, r = distributed.world(), distributed.rank()
-    return range(r * count // k, (r + 1) * count // k)
-
-
 def _gathered(pieces: list[torch.Tensor], device) -> list[torch.Tensor]:
     """Every rank's pieces, in rank (so chunk) order, on every rank."""
     if not distributed.active():
@@ -134,7 +128,7 @@ def violations(system: System, vf, x: torch.Tensor, cfg: VerifyConfig) -> torch.
     rank rolls out whole chunks of ``verify.chunk`` states (the batches one process makes) and they are gathered."""
     nc = -(-x.shape[0] // cfg.chunk)
     mine = [system.is_violation(rollout_costs(system, vf, x[i * cfg.chunk:(i + 1) * cfg.chunk], cfg.dt, cfg.chunk,
-                                              cfg.integrator)) for i in _mine(nc)]
+                                              cfg.integrator)) for i in distributed.mine(nc)]
     out = _gathered(mine, x.device)
     return torch.cat(out) if out else torch.zeros(0, dtype=torch.bool, device=x.device)
 
@@ -324,7 +318,8 @@ def _chunk_sums(system: System, n: int, streams: Streams, key: int, chunk: int, 
     """``fn(x)`` (a vector of sums) of every chunk of n uniform states, added up in chunk order: each rank
     evaluates its chunks, and the same float64 sums come out whatever the number of ranks."""
     nc = -(-n // chunk)
-    mine = [fn(uniform_states(system, n, streams, key, chunk, range(i, i + 1), fixed)).double() for i in _mine(nc)]
+    mine = [fn(uniform_states(system, n, streams, key, chunk, range(i, i + 1), fixed)).double()
+            for i in distributed.mine(nc)]
     parts = _gathered(mine, streams.device)
     total = torch.zeros_like(parts[0])
     for part in parts:

@@ -208,37 +208,31 @@ class _FusedSampler:
 
     def iteration(self, fused: Callable, system: System, x0: torch.Tensor, steps: torch.Tensor, k_min: int,
                   nom: torch.Tensor, it: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Samples ``[H, B, N, m]`` (a view of ``[H, m, B, N]``) around ``nom [H, B, m]`` and their costs."""
-        h, b, m = nom.shape
+        """Samples ``[H, B, N, m]`` (a view of ``[H, m, B, N]``) around ``nom [H, B, m]`` and their costs, each
+        time step perturbed just before the fused rollout integrates it."""
+        b = nom.shape[1]
         u = self.u
         if self.reuse:
             pool, start = self.pool, it % self.rows
         else:
             pool, start = self.noise.fill(self.shape, self.cfg.perturbation, nom.dtype, nom.device), 0
         nom_t = nom.permute(0, 2, 1).unsqueeze(-1).contiguous()  # [H, m, B, 1]
-        j = self._block(fused, system, x0, steps, k_min, nom_t, pool, start, 0, b)
-        return u.permute(0, 2, 3, 1), j
-
-    def _block(self, fused: Callable, system: System, x0: torch.Tensor, steps: torch.Tensor, k_min: int,
-               nom_t: torch.Tensor, pool: torch.Tensor, start: int, b0: int, b1: int) -> torch.Tensor:
-        """The costs ``[b1 - b0, N]`` of states b0..b1-1, perturbing each step just before it is integrated."""
-        u, rows, bounds = self.u[:, :, b0:b1], self.rows, self.bounds
-        lo_r = (start + b0) % rows  # the pool row of state b0
-        nb = b1 - b0
-        first = min(nb, rows - lo_r)  # states b0.. use rows lo_r.., the rest rows 0..
+        bounds = self.bounds
+        first = min(b, self.rows - start)  # states 0.. use pool rows start.., the rest rows 0..
 
         def perturb_step(k: int) -> None:
             # one component at a time with scalar std and bounds: the vectorised kernels (a broadcast tensor
             # std or bound makes add and clamp several times slower); in cache, one step at a time
             for i, (sd, low, high) in enumerate(bounds):
-                src, dst, nk = pool[k, i], u[k, i], nom_t[k, i, b0:b1]
-                torch.add(nk[:first], src[lo_r:lo_r + first], alpha=sd, out=dst[:first])
-                if first < nb:
-                    torch.add(nk[first:], src[:nb - first], alpha=sd, out=dst[first:])
+                src, dst, nk = pool[k, i], u[k, i], nom_t[k, i]
+                torch.add(nk[:first], src[start:start + first], alpha=sd, out=dst[:first])
+                if first < b:
+                    torch.add(nk[first:], src[:b - first], alpha=sd, out=dst[first:])
                 dst.clamp_(low, high)
-            u[k, :, :, 0] = nom_t[k, :, b0:b1, 0]  # sample 0 is the nominal (Remark 1)
+            u[k, :, :, 0] = nom_t[k, :, :, 0]  # sample 0 is the nominal (Remark 1)
 
-        return fused(system, x0[b0:b1], u, steps[b0:b1], k_min, self.cfg.dt, perturb_step)
+        j = fused(system, x0, u, steps, k_min, self.cfg.dt, perturb_step)
+        return u.permute(0, 2, 3, 1), j
 
 
 def optimize(
@@ -468,11 +462,9 @@ def generate(
 def generate_shared(system: System, cfg: MPCConfig, seed: int, device, **kwargs) -> dict[str, np.ndarray]:
     """:func:`generate` with the batches split over the ranks of a torchrun job and gathered in batch order:
     every rank gets the arrays one process makes (each batch has its own stream)."""
-    k, r = distributed.world(), distributed.rank()
-    if k == 1:
+    if not distributed.active():
         return generate(system, cfg, seed, device, **kwargs)
-    nb = num_batches(cfg)
-    mine = generate(system, cfg, seed, device, batches=range(r * nb // k, (r + 1) * nb // k), **kwargs)
+    mine = generate(system, cfg, seed, device, batches=distributed.mine(num_batches(cfg)), **kwargs)
     parts = distributed.gather_objects(mine)
     out = {key: concat_padded([p[key] for p in parts])
            for key in ("t", "x", "v", "traj_x", "traj_u", "traj_t0", "batch_horizons")}

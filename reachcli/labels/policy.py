@@ -72,8 +72,7 @@ def policy_labels(config: Config, system: System, vf, index: int, device, parent
     seed = stream_seed(config.seed, 2000 + index)
     ts, xs, vs = [], [], []
     start = time.perf_counter()
-    k_ranks, r = distributed.world(), distributed.rank()
-    for b in range(r * nb // k_ranks, (r + 1) * nb // k_ranks):  # this rank's batches (all in one process)
+    for b in distributed.mine(nb):  # this rank's batches (all of them in one process)
         g = batch_generator(seed, b, device)
         size = min(fc.batch_size, fc.num_states - b * fc.batch_size)
         x0 = system.sample_states(size, g, device=device)
@@ -94,7 +93,7 @@ def policy_labels(config: Config, system: System, vf, index: int, device, parent
         xs.append(x[keep])
         vs.append(v[keep])
     seconds = time.perf_counter() - start
-    if k_ranks > 1:
+    if distributed.active():
         parts = distributed.gather_objects((ts, xs, vs, seconds))
         ts, xs, vs = ([a for p in parts for a in p[i]] for i in range(3))
         seconds = max(p[3] for p in parts)

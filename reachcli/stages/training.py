@@ -31,9 +31,7 @@ def _setup(config: Config, out: str | Path, phase: str, lr: float):
     """System, device, the config's network, Adam, the phase's generator and its interrupted run (or None)."""
     system, device = build_system(config), distributed.setup(resolve_device(config.device))
     files.prepare(out)
-    if distributed.is_main():
-        files.remove_stale(ckpt.partial_path(out))
-    distributed.barrier()
+    distributed.on_main(lambda: files.remove_stale(ckpt.partial_path(out)))
     torch.manual_seed(config.seed)
     model = build_model(system, config.model, device)
     opt = train.make_optimizer(model, lr)
@@ -62,9 +60,7 @@ def _metrics(out: Path, phase: str, step: int) -> Iterator[train.MetricsLog]:
 
 def _finish(out: Path) -> Path:
     """The finished phase's checkpoint under its name (rank 0 renames; every rank returns once it is there)."""
-    if distributed.is_main():
-        ckpt.partial_path(out).replace(out)
-    distributed.barrier()
+    distributed.on_main(lambda: ckpt.partial_path(out).replace(out))
     return out
 
 
@@ -75,9 +71,7 @@ def _write_shared(path: Path, make) -> None:
     distributed.barrier()
     if need:
         labels = make()
-        if distributed.is_main():
-            write_labels(path, labels)
-    distributed.barrier()
+        distributed.on_main(lambda: write_labels(path, labels))
 
 
 def pretrain(config: Config, inp: str | Path, out: str | Path) -> Path:
@@ -149,9 +143,7 @@ def curriculum(config: Config, inp: str | Path | None, init: str | Path | None, 
         path = out.with_name(f"{out.stem}.refine-{st.refinements}.h5")
         labels = policy.refinement_labels(config, system, NetworkValueFunction(model), t_now, st.refinements,
                                           device, [str(ckpt.partial_path(out))])  # shared over the ranks
-        if distributed.is_main():
-            write_labels(path, labels)
-        distributed.barrier()
+        distributed.on_main(lambda: write_labels(path, labels))
         st.labels_path = str(path)
         return _labels(path, system, device)
 
@@ -207,12 +199,16 @@ def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
         if fc.failure_fraction <= 0.0:
             return labels
         pool = out.with_name(f"{out.stem}.failures-{index}.h5")
-        if distributed.is_main() and not pool.exists():  # the network now drew these labels (also on a resume)
+
+        def write_pool() -> None:  # the network now is the one that drew these labels (also on a resume)
+            if pool.exists():
+                return
             previous = out.with_name(f"{out.stem}.failures-{index - 1}.h5") if index else None
             old = read_labels(previous, system) if previous is not None else None
             parents = [str(path)] + ([str(previous)] if previous is not None else [])
             write_labels(pool, policy.failure_pool(config, system, vf, read_labels(path, system), old, parents))
-        distributed.barrier()
+
+        distributed.on_main(write_pool)
         return train.MixedLabels(labels, _labels(pool, system, device), fc.failure_fraction)
 
     labels = relabel(state)
