@@ -235,6 +235,7 @@ class CompareConfig:
     rollout_samples: PosInt = 75683  # uniform states of each method's learned set rolled out under its controller
     cbf_lr: PosFloat = 1e-3  # the neural CBF's Adam rate (neural_clbf's primal_learning_rate)
     cbf_alpha: PosFloat = 1.0  # its decrease condition max_u grad h . f + alpha h >= 0 (neural_clbf's cbf_lambda)
+    cbf_omega: PosFloat | None = None  # the barrier's SIREN omega; None = the case's model.omega (the same network)
 
 
 @dataclass

@@ -3,6 +3,7 @@
 import json
 
 import pytest
+import torch
 from conftest import PIPELINE
 
 from reachcli import stages
@@ -62,6 +63,17 @@ def test_compare_end_to_end_on_the_smoke_profile(tmp_path):
     (case / "compare.json").write_text((b / "compare.json").read_text())
     lines = compare.gather(tmp_path / "all", "smoke").splitlines()
     assert len(lines) == 2 + 4 and "| drone2d | vanilla |" in lines[3] and "0.00 (MSE 7.81)" in lines[3]
+    # a rerun of one method reuses its barrier and gives its row again (each method has its own random stream)
+    cbf_pt = b / "compare" / "neural_cbf" / "cbf.pt"
+    stamp = cbf_pt.stat().st_mtime_ns
+    again = compare.compare(lambda more: load_config(PIPELINE, "smoke", [*extra, *more]), b, ["neural_cbf"],
+                            log=lambda m: None)
+    assert again["rows"] == table["rows"] and cbf_pt.stat().st_mtime_ns == stamp  # the other rows kept
+    said = []
+    compare.compare(lambda more: load_config(PIPELINE, "smoke", [*extra, "compare.cbf_omega=5", *more]), b,
+                    ["neural_cbf"], log=said.append)
+    assert torch.load(cbf_pt, weights_only=True)["settings"]["omega"] == 5.0  # other settings: trained again
+    assert any("trained with other settings" in m for m in said)
 
 
 @pytest.mark.slow

@@ -84,11 +84,25 @@ def _value_row(method: str, cfg: Config, model: Path, report: dict, seconds: flo
             "slice_recovered": first["recovered_volume"] if first else None, "model": str(model)}
 
 
+def _barrier_omega(cfg: Config) -> float:
+    return cfg.model.omega if cfg.compare.cbf_omega is None else cfg.compare.cbf_omega
+
+
 def _barrier(cfg: Config, system, device) -> cbf.BarrierNetwork:
-    """The CBF's network: the case's shape, output scale 1 (h is not a value in metres of l)."""
+    """The CBF's network: the case's shape (omega: ``compare.cbf_omega`` where set), output scale 1 (h is not a
+    value in metres of l)."""
     mc = cfg.model
-    return cbf.BarrierNetwork(system, ModelConfig(width=mc.width, hidden_layers=mc.hidden_layers, omega=mc.omega,
+    return cbf.BarrierNetwork(system, ModelConfig(width=mc.width, hidden_layers=mc.hidden_layers,
+                                                  omega=_barrier_omega(cfg),
                                                   output_scale=1.0, drop_inputs=list(mc.drop_inputs))).to(device)
+
+
+def _cbf_settings(cfg: Config) -> dict:
+    """What a trained barrier depends on beyond the case's labels: a ``cbf.pt`` with other settings is retrained."""
+    mc = cfg.model
+    return {"width": mc.width, "hidden_layers": mc.hidden_layers, "omega": _barrier_omega(cfg),
+            "steps": budget(cfg), "lr": cfg.compare.cbf_lr, "alpha": cfg.compare.cbf_alpha,
+            "batch": cfg.train.data_points, "seed": cfg.seed}
 
 
 def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
@@ -101,14 +115,26 @@ def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
     safe = torch.as_tensor(labels.x)[(v > 0) & (t <= 0.1 * float(system.horizon))].to(device)
     if safe.shape[0] < 10:
         raise ReachError(f"{base / output('bootstrap')}: fewer than 10 full-horizon labels above 0 for the CBF")
-    torch.manual_seed(cfg.seed)
     model = _barrier(cfg, system, device)
-    t0 = time.perf_counter()
-    cbf.train_cbf(system, model, safe, budget(cfg), lr=cfg.compare.cbf_lr, batch=cfg.train.data_points,
-                  generator=g, device=device, alpha=cfg.compare.cbf_alpha)
-    seconds = time.perf_counter() - t0
-    with atomic_buffer(d / "cbf.pt") as buf:
-        torch.save({"kind": "cbf", "model": model.state_dict(), "system": cfg.system, "seconds": seconds}, buf)
+    settings = _cbf_settings(cfg)
+    path = d / "cbf.pt"
+    old = torch.load(path, map_location=device, weights_only=True) if path.exists() else None
+    if old is not None and old.get("settings") == settings:
+        model.load_state_dict(old["model"])  # trained before with these settings: reuse, as the other methods
+        seconds = float(old["seconds"])
+    else:
+        if old is not None:
+            log(f"neural_cbf: {path} was trained with other settings ({old.get('settings')}): training again")
+        torch.manual_seed(cfg.seed)
+        model = _barrier(cfg, system, device)
+        t0 = time.perf_counter()
+        train_g = rng.generator(device, rng.stream_seed(cfg.seed, 5001))  # apart from g: a reuse sees the same g
+        cbf.train_cbf(system, model, safe, budget(cfg), lr=cfg.compare.cbf_lr, batch=cfg.train.data_points,
+                      generator=train_g, device=device, alpha=cfg.compare.cbf_alpha)
+        seconds = time.perf_counter() - t0
+        with atomic_buffer(path) as buf:
+            torch.save({"kind": "cbf", "model": model.state_dict(), "system": cfg.system, "seconds": seconds,
+                        "settings": settings}, buf)
     vf = cbf.CBFValueFunction(model)
     vols = ver.volumes(system, vf, ver.Verified("empty"), cfg.verify.volume_samples, g, device)
     rate, n = _failure_rate(system, vf, cfg, g, device)
@@ -122,10 +148,22 @@ def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
             "slice_recovered": None, "model": str(d / "cbf.pt")}
 
 
+def _merge(path: Path, rows: list[dict], cfg: Config) -> list[dict]:
+    """This call's rows, with the other methods' rows of an earlier table of the same case, seed and budget kept
+    (``--method X`` updates X's row), in :data:`METHODS` order."""
+    mine = {r["method"]: r for r in rows}
+    if path.exists():
+        old = read_json(path)
+        if (old.get("system"), old.get("seed"), old.get("budget_steps")) == (cfg.system, cfg.seed, budget(cfg)):
+            mine = {**{r["method"]: r for r in old.get("rows", [])}, **mine}
+    return [mine[m] for m in METHODS if m in mine]
+
+
 def compare(make_config: Callable[[list[str]], Config], base: str | Path, methods: list[str] | None = None,
             log=print) -> dict:
     """Train the methods that are missing under ``base/compare/<method>``, verify them, and write Table II to
-    ``base/compare.json`` and ``base/compare.md``. The proposed method is the case's own pipeline in ``base``."""
+    ``base/compare.json`` and ``base/compare.md`` (the rows of methods not run this time kept from an earlier table
+    of the same case, seed and budget). The proposed method is the case's own pipeline in ``base``."""
     base = Path(base)
     names = list(methods or METHODS)
     bad = [m for m in names if m not in METHODS]
@@ -142,9 +180,10 @@ def compare(make_config: Callable[[list[str]], Config], base: str | Path, method
         if not (base / output(need)).exists():
             raise ReachError(f"compare: {base / output(need)} is missing: run the case's pipeline first "
                              f"(make {cfg.system} or the stages)")
-    g = rng.generator(device, rng.stream_seed(cfg.seed, 5000))
     rows = []
     for name in names:
+        # one stream per method: a row does not depend on which other methods this call runs
+        g = rng.generator(device, rng.stream_seed(cfg.seed, 5000 + 10 * METHODS.index(name)))
         d = base / "compare" / name
         d.mkdir(parents=True, exist_ok=True)
         if name == "proposed":
@@ -172,7 +211,7 @@ def compare(make_config: Callable[[list[str]], Config], base: str | Path, method
             rows.append(_value_row(name, mc, model, report, float(load_checkpoint(model).get("seconds", 0.0)),
                                    device, g))
     table = {"system": cfg.system, "budget_steps": budget(cfg), "seed": cfg.seed,
-             "slice": next(iter(cfg.verify.slices), None), "rows": rows}
+             "slice": next(iter(cfg.verify.slices), None), "rows": _merge(base / "compare.json", rows, cfg)}
     if gt is not None and cfg.verify.slices:
         table["figure"] = str(figure(cfg, base, table, gt, base / "plots" / "compare_fig3.png"))
     write_json(base / "compare.json", table)
