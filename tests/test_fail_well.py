@@ -67,10 +67,15 @@ def chain(tmp_path_factory):
 
 
 # ---- 1. signals ------------------------------------------------------------------------------------
+def _default_sigint() -> None:
+    """SIGINT as a terminal gives it: a shell's ``cmd &`` starts its job (and so pytest's children) ignoring it."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(args, err_path: Path) -> subprocess.Popen:
     err = err_path.open("w")
     return subprocess.Popen([sys.executable, "-m", "reachcli.cli", *map(str, args)], stdout=subprocess.DEVNULL,
-                            stderr=err, env=env(), cwd=ROOT)
+                            stderr=err, env=env(), cwd=ROOT, preexec_fn=_default_sigint)
 
 
 def _wait_for(cond, proc: subprocess.Popen, what: str, timeout: float = 120) -> None:
