@@ -85,6 +85,7 @@ def _value_row(method: str, cfg: Config, model: Path, report: dict, seconds: flo
 
 
 def _barrier_omega(cfg: Config) -> float:
+    """The barrier's SIREN omega: ``compare.cbf_omega``, else the case's network's."""
     return cfg.model.omega if cfg.compare.cbf_omega is None else cfg.compare.cbf_omega
 
 
@@ -115,6 +116,7 @@ def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
     safe = torch.as_tensor(labels.x)[(v > 0) & (t <= 0.1 * float(system.horizon))].to(device)
     if safe.shape[0] < 10:
         raise ReachError(f"{base / output('bootstrap')}: fewer than 10 full-horizon labels above 0 for the CBF")
+    torch.manual_seed(cfg.seed)
     model = _barrier(cfg, system, device)
     settings = _cbf_settings(cfg)
     path = d / "cbf.pt"
@@ -125,8 +127,6 @@ def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
     else:
         if old is not None:
             log(f"neural_cbf: {path} was trained with other settings ({old.get('settings')}): training again")
-        torch.manual_seed(cfg.seed)
-        model = _barrier(cfg, system, device)
         t0 = time.perf_counter()
         train_g = rng.generator(device, rng.stream_seed(cfg.seed, 5001))  # apart from g: a reuse sees the same g
         cbf.train_cbf(system, model, safe, budget(cfg), lr=cfg.compare.cbf_lr, batch=cfg.train.data_points,
@@ -145,7 +145,7 @@ def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
     return {"method": "neural_cbf", "learned_volume": vols["learned_volume"], "recovered_volume": None,
             "verified_set": None, "delta": None, "mse": None, "rollout_failure_rate": rate, "rollout_samples": n,
             "train_seconds": seconds, "slice_learned": sl["learned_volume"] if sl else None,
-            "slice_recovered": None, "model": str(d / "cbf.pt")}
+            "slice_recovered": None, "model": str(path)}
 
 
 def _merge(path: Path, rows: list[dict], cfg: Config) -> list[dict]:
