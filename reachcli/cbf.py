@@ -9,13 +9,16 @@ Sign convention: h > 0 is safe (``neural_clbf`` learns V = -h < 0 on the safe se
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 import torch
 from torch import nn
 
+from reachcli import signals
 from reachcli.config import ModelConfig
 from reachcli.model import input_layout, sine_mlp, state_features
+from reachcli.progress import bar
 from reachcli.valuefn import ValueFunction
 from systems.base import ControlAffineSystem, System
 
@@ -111,30 +114,68 @@ def sample_unsafe(system: System, n: int, generator: torch.Generator, device, ma
 def train_cbf(
     system: System, model: nn.Module, x_safe: torch.Tensor, steps: int, lr: float = LR, batch: int = 1024,
     generator: torch.Generator | None = None, device="cpu", alpha: float = ALPHA, log: Callable | None = None,
-    log_every: int = 100, **loss_kw,
+    log_every: int = 100, resume: dict | None = None, save: Callable[[dict], None] | None = None,
+    save_every: int = 0, progress: bool = False, **loss_kw,
 ) -> nn.Module:
     """Fit h by Adam: each step ``batch`` safe states drawn from ``x_safe`` (e.g. states with an MPC label
     above 0), ``batch`` fresh failure states and ``batch`` fresh box states for the decrease condition.
 
-    ``loss_kw`` passes eps and weights to :func:`cbf_loss`; ``log(step, total, parts)`` every ``log_every``.
+    ``loss_kw`` passes eps and weights to :func:`cbf_loss`; ``log(step, total, parts)`` every ``log_every``
+    steps, and ``progress`` shows a bar (plain lines in a batch log) with the same numbers. ``save(state)`` gets
+    :func:`training_state` every ``save_every`` steps and when SIGINT or SIGTERM stops the loop (which then
+    raises :class:`signals.Interrupted`); ``resume`` (such a state) goes on from its step with its optimizer and
+    generator, so an interrupted run ends where an uninterrupted one does, bit for bit.
     """
     _require_avoid(system)
     if x_safe.shape[0] == 0:
         raise ValueError("train_cbf needs at least one safe state")
     x_safe = x_safe.to(device=device, dtype=torch.float32)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
+    first, base_seconds = 0, 0.0
+    if resume is not None:
+        model.load_state_dict(resume["model"])
+        opt.load_state_dict(resume["optimizer"])
+        if generator is not None:
+            generator.set_state(resume["generator"])
+        first, base_seconds = int(resume["step"]), float(resume.get("seconds", 0.0))
     gen_device = generator.device if generator is not None else "cpu"
-    for k in range(steps):
-        idx = torch.randint(x_safe.shape[0], (batch,), generator=generator, device=gen_device).to(device)
-        x_unsafe = sample_unsafe(system, batch, generator, device)
-        x_dec = system.sample_states(batch, generator, device=device)
-        total, parts = cbf_loss(model, system, x_safe[idx], x_unsafe, x_dec, alpha=alpha, **loss_kw)
-        opt.zero_grad(set_to_none=True)
-        total.backward()
-        opt.step()
-        if log is not None and (k % log_every == 0 or k == steps - 1):
-            log(k, float(total.detach()), {name: float(v.detach()) for name, v in parts.items()})
+    start = time.perf_counter()
+
+    def state(step: int) -> dict:
+        return training_state(model, opt, generator, step, base_seconds + time.perf_counter() - start)
+
+    with bar("neural_cbf", steps, show=progress) as pb, signals.deferred():
+        for k in range(first, steps):
+            idx = torch.randint(x_safe.shape[0], (batch,), generator=generator, device=gen_device).to(device)
+            x_unsafe = sample_unsafe(system, batch, generator, device)
+            x_dec = system.sample_states(batch, generator, device=device)
+            total, parts = cbf_loss(model, system, x_safe[idx], x_unsafe, x_dec, alpha=alpha, **loss_kw)
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            opt.step()
+            if (log is not None or progress) and (k % log_every == 0 or k == steps - 1):
+                vals = {name: float(v.detach()) for name, v in parts.items()}
+                if log is not None:
+                    log(k, float(total.detach()), vals)
+                if progress:
+                    rate = (k + 1 - first) / max(time.perf_counter() - start, 1e-9)
+                    pb.update(k + 1, loss=f"{float(total.detach()):.4g}", safe=f"{vals['safe']:.3g}",
+                              unsafe=f"{vals['unsafe']:.3g}", decrease=f"{vals['decrease']:.3g}",
+                              steps_s=f"{rate:.1f}")
+            sig = signals.take()
+            if save is not None and (sig or (save_every and (k + 1) % save_every == 0 and k + 1 < steps)):
+                save(state(k + 1))
+            if sig:
+                kept = "; the same command resumes from its checkpoint" if save is not None else ""
+                raise signals.Interrupted(sig, f"neural_cbf stopped at step {k + 1} of {steps}{kept}")
     return model
+
+
+def training_state(model: nn.Module, opt: torch.optim.Optimizer, generator: torch.Generator | None, step: int,
+                   seconds: float) -> dict:
+    """What :func:`train_cbf` resumes from: tensors and plain data only (loads with ``weights_only=True``)."""
+    return {"step": step, "seconds": seconds, "model": model.state_dict(), "optimizer": opt.state_dict(),
+            "generator": generator.get_state() if generator is not None else None}
 
 
 class CBFValueFunction(ValueFunction):

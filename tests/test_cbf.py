@@ -115,3 +115,43 @@ def test_training_learns_a_mostly_sound_barrier():
     starts = xt[inside][:500]
     safe = ~s.is_violation(rollout_costs(s, vf, starts, dt=0.01))
     assert float(safe.float().mean()) > 0.8  # measured 0.88-0.96
+
+
+def test_an_interrupted_training_resumes_bit_for_bit():
+    """A SIGTERM held at step 7 of 20 checkpoints and stops; the resumed run ends with the parameters of an
+    uninterrupted one (optimizer moments and the generator come back too: without them the runs differ)."""
+    import signal
+
+    from reachcli import signals
+
+    s = DoubleIntegrator()
+    x_safe = box_states(s, 500)[:200].float()
+    cfg = ModelConfig(width=16, hidden_layers=1, omega=10.0, output_scale=1.0)
+
+    def fresh():
+        torch.manual_seed(0)
+        return BarrierNetwork(s, cfg)
+
+    whole = train_cbf(s, fresh(), x_safe, steps=20, batch=32, generator=torch.Generator().manual_seed(3))
+    saved = []
+
+    def stop_at_7(k, total, parts):
+        if k == 6:
+            signals._held.append(int(signal.SIGTERM))  # as the handler does inside signals.deferred()
+
+    g = torch.Generator().manual_seed(3)
+    with pytest.raises(signals.Interrupted) as stop:
+        train_cbf(s, fresh(), x_safe, steps=20, batch=32, generator=g, log=stop_at_7, log_every=1,
+                  save=saved.append, save_every=50)
+    assert stop.value.exit_code == 128 + signal.SIGTERM and "step 7 of 20" in stop.value.kept
+    assert [st["step"] for st in saved] == [7]
+    other = fresh()  # another network and generator: the checkpoint alone must carry the run on
+    resumed = train_cbf(s, other, x_safe, steps=20, batch=32, generator=torch.Generator().manual_seed(99),
+                        resume=saved[0])
+    for a, b in zip(whole.parameters(), resumed.parameters(), strict=True):
+        assert torch.equal(a, b)
+    part = dict(saved[0])
+    part["optimizer"] = torch.optim.Adam(fresh().parameters()).state_dict()  # moments lost: a different run
+    lost = train_cbf(s, fresh(), x_safe, steps=20, batch=32, generator=torch.Generator().manual_seed(99),
+                     resume=part)
+    assert not all(torch.equal(a, b) for a, b in zip(whole.parameters(), lost.parameters(), strict=True))

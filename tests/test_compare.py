@@ -66,6 +66,7 @@ def test_compare_end_to_end_on_the_smoke_profile(tmp_path):
     # a rerun of one method reuses its barrier and gives its row again (each method has its own random stream)
     cbf_pt = b / "compare" / "neural_cbf" / "cbf.pt"
     stamp = cbf_pt.stat().st_mtime_ns
+    assert not (b / "compare" / "neural_cbf" / "cbf.pt.partial").exists()  # the finished run's partial is gone
     again = compare.compare(lambda more: load_config(PIPELINE, "smoke", [*extra, *more]), b, ["neural_cbf"],
                             log=lambda m: None)
     assert again["rows"] == table["rows"] and cbf_pt.stat().st_mtime_ns == stamp  # the other rows kept
@@ -89,3 +90,46 @@ def test_the_ablation_runs_for_a_case_without_a_ground_truth(tmp_path):
     assert not (tmp_path / "groundtruth.h5").exists()
     text = format_table(rows, "fig4", "quadrotor")
     assert "paper (quadrotor): full 93.69%" in text and text.count("\n") == 3
+
+
+def test_an_interrupted_barrier_training_resumes_from_its_partial_checkpoint(tmp_path, monkeypatch):
+    """SIGTERM during the CBF's training leaves ``cbf.pt.partial``; the same call resumes it and ends with the
+    barrier of an uninterrupted run; a partial of other settings is not resumed."""
+    import signal
+
+    from reachcli import signals
+    from reachcli.stages.common import build_system
+
+    cfg = load_config(PIPELINE, "smoke")
+    system = build_system(cfg)
+    safe = system.sample_states(300, torch.Generator().manual_seed(0))
+    settings = compare._cbf_settings(cfg)
+
+    def train(d, log=lambda m: None):
+        torch.manual_seed(cfg.seed)
+        model = compare._barrier(cfg, system, "cpu")
+        compare._train_barrier(cfg, system, model, safe, settings, d, "cpu", log)
+        return model
+
+    whole = train(tmp_path / "whole")
+    calls = [0]
+    real_take = signals.take
+
+    def take():
+        calls[0] += 1
+        return int(signal.SIGTERM) if calls[0] == 33 else real_take()
+
+    monkeypatch.setattr(signals, "take", take)
+    d = tmp_path / "cut"
+    with pytest.raises(signals.Interrupted):
+        train(d)
+    assert torch.load(d / "cbf.pt.partial", weights_only=True)["step"] == 33
+    said = []
+    resumed = train(d, said.append)
+    assert said == [f"neural_cbf: resuming the interrupted run {d / 'cbf.pt.partial'} at step 33"]
+    for a, b in zip(whole.parameters(), resumed.parameters(), strict=True):
+        assert torch.equal(a, b)
+    settings["lr"] = 2 * settings["lr"]  # the partial on disk now has other settings
+    said.clear()
+    train(d, said.append)
+    assert len(said) == 1 and "has other settings" in said[0]

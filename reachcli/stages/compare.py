@@ -106,6 +106,31 @@ def _cbf_settings(cfg: Config) -> dict:
             "batch": cfg.train.data_points, "seed": cfg.seed}
 
 
+def _train_barrier(cfg: Config, system, model, safe: torch.Tensor, settings: dict, d: Path, device, log) -> float:
+    """Train the barrier, checkpointing to ``d/cbf.pt.partial`` every ``train.checkpoint_every`` steps and on
+    SIGINT/SIGTERM; a partial run with the same settings is resumed. Returns the training seconds of the run."""
+    partial = d / "cbf.pt.partial"
+    resume = None
+    if partial.exists():
+        state = torch.load(partial, map_location=device, weights_only=True)
+        if state.get("settings") == settings:
+            resume = state
+            log(f"neural_cbf: resuming the interrupted run {partial} at step {state['step']}")
+        else:
+            log(f"neural_cbf: {partial} has other settings ({state.get('settings')}): starting again")
+    train_g = rng.generator(device, rng.stream_seed(cfg.seed, 5001))  # apart from g: a reuse sees the same g
+
+    def save(state: dict) -> None:
+        with atomic_buffer(partial) as buf:
+            torch.save({**state, "settings": settings, "kind": "cbf-partial"}, buf)
+
+    t0 = time.perf_counter()
+    cbf.train_cbf(system, model, safe, budget(cfg), lr=cfg.compare.cbf_lr, batch=cfg.train.data_points,
+                  generator=train_g, device=device, alpha=cfg.compare.cbf_alpha, resume=resume, save=save,
+                  save_every=cfg.train.checkpoint_every, progress=True)
+    return float(resume["seconds"] if resume else 0.0) + time.perf_counter() - t0
+
+
 def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
     """Train the barrier on the case's labels (safe: full-horizon MPC labels above 0), then judge {h > 0}."""
     system = build_system(cfg)
@@ -127,14 +152,11 @@ def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
     else:
         if old is not None:
             log(f"neural_cbf: {path} was trained with other settings ({old.get('settings')}): training again")
-        t0 = time.perf_counter()
-        train_g = rng.generator(device, rng.stream_seed(cfg.seed, 5001))  # apart from g: a reuse sees the same g
-        cbf.train_cbf(system, model, safe, budget(cfg), lr=cfg.compare.cbf_lr, batch=cfg.train.data_points,
-                      generator=train_g, device=device, alpha=cfg.compare.cbf_alpha)
-        seconds = time.perf_counter() - t0
+        seconds = _train_barrier(cfg, system, model, safe, settings, d, device, log)
         with atomic_buffer(path) as buf:
             torch.save({"kind": "cbf", "model": model.state_dict(), "system": cfg.system, "seconds": seconds,
                         "settings": settings}, buf)
+        (d / "cbf.pt.partial").unlink(missing_ok=True)
     vf = cbf.CBFValueFunction(model)
     vols = ver.volumes(system, vf, ver.Verified("empty"), cfg.verify.volume_samples, g, device)
     rate, n = _failure_rate(system, vf, cfg, g, device)
