@@ -54,6 +54,8 @@ def test_compare_end_to_end_on_the_smoke_profile(tmp_path):
     cbf = rows["neural_cbf"]
     assert cbf["recovered_volume"] is None and cbf["mse"] is None and 0 <= cbf["learned_volume"] <= 1
     assert all(r["rollout_samples"] in (0, 500) for r in rows.values())
+    assert table["stage"] == "compare" and table["torch_threads"] >= 1 and table["config_digest"] == cfg.digest()
+    assert rows["vanilla"]["config_digest"] != rows["proposed"]["config_digest"]  # each row its own config
     md = (b / "compare.md").read_text().splitlines()
     assert len(md) == 2 + 4 and md[0].startswith("| method | learned | recovered | K=12")
     assert json.loads((b / "compare.json").read_text()) == json.loads(json.dumps(table))

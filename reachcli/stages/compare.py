@@ -20,7 +20,7 @@ import torch
 
 from reachcli import cbf, rng
 from reachcli import verify as ver
-from reachcli.artifacts import read_json, read_labels, write_json
+from reachcli.artifacts import provenance, read_json, read_labels, write_json
 from reachcli.checkpoint import load_checkpoint
 from reachcli.config import Config
 from reachcli.errors import ArgumentError, ReachError
@@ -81,7 +81,8 @@ def _value_row(method: str, cfg: Config, model: Path, report: dict, seconds: flo
             "delta": report["delta"], "mse": (report.get("ground_truth") or {}).get("mse"),
             "rollout_failure_rate": rate, "rollout_samples": n, "train_seconds": seconds,
             "slice_learned": first["learned_volume"] if first else None,
-            "slice_recovered": first["recovered_volume"] if first else None, "model": str(model)}
+            "slice_recovered": first["recovered_volume"] if first else None, "model": str(model),
+            "config_digest": cfg.digest()}
 
 
 def _barrier_omega(cfg: Config) -> float:
@@ -167,7 +168,7 @@ def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
     return {"method": "neural_cbf", "learned_volume": vols["learned_volume"], "recovered_volume": None,
             "verified_set": None, "delta": None, "mse": None, "rollout_failure_rate": rate, "rollout_samples": n,
             "train_seconds": seconds, "slice_learned": sl["learned_volume"] if sl else None,
-            "slice_recovered": None, "model": str(path)}
+            "slice_recovered": None, "model": str(path), "config_digest": cfg.digest()}
 
 
 def _merge(path: Path, rows: list[dict], cfg: Config) -> list[dict]:
@@ -232,7 +233,7 @@ def compare(make_config: Callable[[list[str]], Config], base: str | Path, method
             report = evaluate.verify(mc, model, d / output("verify"), None, gt, log=log)
             rows.append(_value_row(name, mc, model, report, float(load_checkpoint(model).get("seconds", 0.0)),
                                    device, g))
-    table = {"system": cfg.system, "budget_steps": budget(cfg), "seed": cfg.seed,
+    table = {**provenance(cfg, "compare", [base / output("verify")]), "budget_steps": budget(cfg),
              "slice": next(iter(cfg.verify.slices), None), "rows": _merge(base / "compare.json", rows, cfg)}
     if gt is not None and cfg.verify.slices:
         table["figure"] = str(figure(cfg, base, table, gt, base / "plots" / "compare_fig3.png"))
