@@ -1,6 +1,7 @@
 """The paper's comparison (Table II): each baseline trained on the case's budget, the table from the artifacts."""
 
 import json
+import os
 
 import pytest
 import torch
@@ -72,6 +73,16 @@ def test_compare_end_to_end_on_the_smoke_profile(tmp_path):
     again = compare.compare(lambda more: load_config(PIPELINE, "smoke", [*extra, *more]), b, ["neural_cbf"],
                             log=lambda m: None)
     assert again["rows"] == table["rows"] and cbf_pt.stat().st_mtime_ns == stamp  # the other rows kept
+    rep = b / "compare" / "vanilla" / "verify.json"
+    stamp, said = rep.stat().st_mtime_ns, []
+    again = compare.compare(lambda more: load_config(PIPELINE, "smoke", [*extra, *more]), b, ["vanilla"],
+                            log=said.append)
+    assert rep.stat().st_mtime_ns == stamp and any("reused" in m for m in said)  # the same model: not verified again
+    assert again["rows"] == table["rows"]
+    van_pt = b / "compare" / "vanilla" / "curriculum.pt"
+    os.utime(van_pt, ns=(stamp + 10**9, stamp + 10**9))  # a model written after its report: verified again
+    compare.compare(lambda more: load_config(PIPELINE, "smoke", [*extra, *more]), b, ["vanilla"], log=lambda m: None)
+    assert rep.stat().st_mtime_ns != stamp
     said = []
     compare.compare(lambda more: load_config(PIPELINE, "smoke", [*extra, "compare.cbf_omega=5", *more]), b,
                     ["neural_cbf"], log=said.append)

@@ -171,6 +171,19 @@ def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
             "slice_recovered": None, "model": str(path), "config_digest": cfg.digest()}
 
 
+def _verified(cfg: Config, model: Path, out: Path, gt: Path | None, log) -> dict:
+    """``reach verify`` of a baseline's model, or its earlier report where that is of this model file (not
+    rewritten since), this config and this ground truth: a rerun of the table does not verify again."""
+    if out.exists():
+        old = read_json(out)
+        same_truth = (old.get("ground_truth") or {}).get("file") == (str(gt) if gt is not None else None)
+        if (old.get("model"), old.get("config_digest")) == (str(model), cfg.digest()) and same_truth \
+                and model.stat().st_mtime_ns <= out.stat().st_mtime_ns:
+            log(f"{out}: the report of this model and config, reused")
+            return old
+    return evaluate.verify(cfg, model, out, None, gt, log=log)
+
+
 def _merge(path: Path, rows: list[dict], cfg: Config) -> list[dict]:
     """This call's rows, with the other methods' rows of an earlier table of the same case, seed and budget kept
     (``--method X`` updates X's row), in :data:`METHODS` order."""
@@ -230,7 +243,7 @@ def compare(make_config: Callable[[list[str]], Config], base: str | Path, method
                 model = d / output("pretrain")
                 if not model.exists():
                     training.pretrain(mc, labels, model)
-            report = evaluate.verify(mc, model, d / output("verify"), None, gt, log=log)
+            report = _verified(mc, model, d / output("verify"), gt, log)
             rows.append(_value_row(name, mc, model, report, float(load_checkpoint(model).get("seconds", 0.0)),
                                    device, g))
     table = {**provenance(cfg, "compare", [base / output("verify")]), "budget_steps": budget(cfg),
