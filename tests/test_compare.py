@@ -146,3 +146,87 @@ def test_an_interrupted_barrier_training_resumes_from_its_partial_checkpoint(tmp
     said.clear()
     train(d, said.append)
     assert len(said) == 1 and "has other settings" in said[0]
+
+
+class _ExactDoubleIntegrator(torch.nn.Module):
+    """The double integrator's exact avoid value plus theta * (T - t) sin(3 x1): exact at theta = 0, and
+    with the network's interface (``system``, ``x_mid``, ``value_and_grads``) so a training step can take it."""
+
+    def __init__(self, theta: float) -> None:
+        super().__init__()
+        from toy_systems import DoubleIntegrator
+
+        self.system = DoubleIntegrator("avoid")
+        self.theta = torch.nn.Parameter(torch.tensor(theta))
+        self.register_buffer("x_mid", torch.zeros(2))
+
+    def forward(self, t, x):
+        from test_losses import analytic_di
+
+        return analytic_di(t, x, self.system.horizon) + self.theta * (self.system.horizon - t) * torch.sin(3 * x[:, 0])
+
+    def value_and_grads(self, t, x):
+        t, x = t.detach().requires_grad_(True), x.detach().requires_grad_(True)
+        v = self(t, x)
+        dvdt, dvdx = torch.autograd.grad(v.sum(), (t, x), create_graph=True)
+        return v, dvdt, dvdx
+
+
+def test_the_vanilla_loss_vanishes_on_the_exact_value_and_only_there():
+    """Vanilla's training step (the curriculum with its overrides: PDE only, no labels) on the exact value: zero
+    loss and zero gradient; off it by a representable term, a positive loss whose gradient points back."""
+    from reachcli.checkpoint import TrainState
+    from reachcli.train import train_step
+
+    base = load_config(PIPELINE, "smoke")
+    cfg = load_config(PIPELINE, "smoke", [*compare.overrides("vanilla", base), "train.pde_points=4000"])
+
+    class Seen(torch.optim.SGD):  # a step that leaves theta where it is and keeps the gradient it was given
+        def step(self, closure=None):
+            self.grad = float(self.param_groups[0]["params"][0].grad)
+            return super().step(closure)
+
+    def step(theta):
+        model = _ExactDoubleIntegrator(theta)
+        opt = Seen(model.parameters(), lr=0.0)
+        res = train_step(model, opt, cfg, TrainState(phase="curriculum"), None, 0.0, torch.Generator().manual_seed(0))
+        return res, opt.grad
+
+    exact, grad = step(0.0)
+    assert exact.pde < 1e-5 and exact.data == 0.0 and abs(grad) < 1e-5
+    off, grad = step(0.2)
+    assert off.pde > 1e-2 and grad > 0  # gradient descent lowers theta towards the exact 0
+
+
+def test_distillation_reproduces_labels_it_can_fit(tmp_path):
+    """Labels made by a teacher of the student's own architecture (so a perfect fit exists) at uniform states of
+    the window: distillation's supervised training reproduces the teacher at fresh states."""
+    from reachcli.artifacts import LabelSet, provenance, system_attrs, write_labels
+    from reachcli.model import build_model
+    from reachcli.stages.common import build_system
+
+    shape = ["model.omega=3", "model.width=32", "model.hidden_layers=2", "train.lr=3e-3", "train.data_points=256"]
+    base = load_config(PIPELINE, "smoke", shape)
+    cfg = load_config(PIPELINE, "smoke", [*shape, *compare.overrides("distillation", base), "pretrain.steps=800"])
+    system = build_system(cfg)
+    torch.manual_seed(1234)  # the student starts from the config's seed 0: another network
+    teacher = build_model(system, cfg.model, "cpu")
+
+    def draws(n, seed):
+        g = torch.Generator().manual_seed(seed)
+        return torch.rand(n, generator=g) * float(system.horizon), system.sample_states(n, g)
+
+    t, x = draws(3000, 5)
+    with torch.no_grad():
+        v = teacher(t, x)
+    attrs = {**provenance(cfg, "bootstrap"), **system_attrs(system)}
+    write_labels(tmp_path / "teacher.h5", LabelSet(t=t.numpy(), x=x.numpy(), v=v.numpy(), attrs=attrs))
+    out = stages.pretrain(cfg, tmp_path / "teacher.h5", tmp_path / "student.pt")
+    student = build_model(system, cfg.model, "cpu")
+    student.load_state_dict(torch.load(out, weights_only=True)["model"])
+    t, x = draws(4000, 7)
+    with torch.no_grad():
+        want, got = teacher(t, x), student(t, x)
+        before = (build_model(system, cfg.model, "cpu")(t, x) - want).abs().mean()
+    err = float((got - want).abs().mean())
+    assert err < 0.1 * float(want.std()) and err < 0.2 * float(before)
