@@ -230,3 +230,21 @@ def test_distillation_reproduces_labels_it_can_fit(tmp_path):
         before = (build_model(system, cfg.model, "cpu")(t, x) - want).abs().mean()
     err = float((got - want).abs().mean())
     assert err < 0.1 * float(want.std()) and err < 0.2 * float(before)
+
+
+def test_a_row_asks_only_for_the_pipeline_stages_it_reads(tmp_path):
+    """Vanilla and distillation need nothing of the case's pipeline (they can train beside it); the proposed
+    row needs its finetune and verify report, the CBF its labels, each named in the error."""
+    from reachcli.errors import ReachError
+
+    def make(more):
+        return load_config(PIPELINE, "smoke", ["curriculum.steps=2", "pretrain.steps=0", "finetune.steps=0",
+                                                "compare.rollout_samples=50", *more])
+
+    with pytest.raises(ReachError, match=r"finetune.pt is missing, and the proposed row needs it"):
+        compare.compare(make, tmp_path, ["proposed"], log=lambda m: None)
+    with pytest.raises(ReachError, match=r"boot.h5 is missing, and the neural_cbf row needs it"):
+        compare.compare(make, tmp_path, ["vanilla", "neural_cbf"], log=lambda m: None)
+    assert not (tmp_path / "compare" / "vanilla").exists()  # refused before any work
+    table = compare.compare(make, tmp_path, ["vanilla"], log=lambda m: None)
+    assert [r["method"] for r in table["rows"]] == ["vanilla"] and "figure" not in table

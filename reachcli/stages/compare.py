@@ -33,6 +33,7 @@ from reachcli.stages import data, evaluate, training
 from reachcli.stages.common import build_system, resolve_device
 
 METHODS = ("proposed", "vanilla", "distillation", "neural_cbf")
+NEEDS = {"proposed": ("finetune", "verify"), "neural_cbf": ("bootstrap",)}  # the case's stages a row reads
 # the paper's Table II (recovered volume %, the CBF's learned volume; pubsub as shares of the true set) and hours
 PAPER = {
     "drone2d": {"vanilla": "0.00 (MSE 7.81), 0.05 h", "distillation": "0.00 (MSE 0.41), 0.1 h",
@@ -212,10 +213,11 @@ def compare(make_config: Callable[[list[str]], Config], base: str | Path, method
     device = resolve_device(cfg.device)
     gt = base / output("ground-truth")
     gt = gt if gt.exists() else None
-    for need in ("bootstrap", "finetune", "verify"):
-        if not (base / output(need)).exists():
-            raise ReachError(f"compare: {base / output(need)} is missing: run the case's pipeline first "
-                             f"(make {cfg.system} or the stages)")
+    for name in names:  # vanilla and distillation need nothing of the pipeline: they can run beside it
+        for need in NEEDS.get(name, ()):
+            if not (base / output(need)).exists():
+                raise ReachError(f"compare: {base / output(need)} is missing, and the {name} row needs it: run the "
+                                 f"case's pipeline first (make {cfg.system} or the stages)")
     rows = []
     for name in names:
         # one stream per method: a row does not depend on which other methods this call runs
@@ -248,7 +250,7 @@ def compare(make_config: Callable[[list[str]], Config], base: str | Path, method
                                    device, g))
     table = {**provenance(cfg, "compare", [base / output("verify")]), "budget_steps": budget(cfg),
              "slice": next(iter(cfg.verify.slices), None), "rows": _merge(base / "compare.json", rows, cfg)}
-    if gt is not None and cfg.verify.slices:
+    if gt is not None and cfg.verify.slices and (base / output("bootstrap")).exists():
         table["figure"] = str(figure(cfg, base, table, gt, base / "plots" / "compare_fig3.png"))
     write_json(base / "compare.json", table)
     write_bytes(base / "compare.md", (format_table(table) + "\n").encode())
