@@ -154,12 +154,12 @@ def train_cbf(
             total.backward()
             opt.step()
             if (log is not None or progress) and (k % log_every == 0 or k == steps - 1):
-                vals = {name: float(v.detach()) for name, v in parts.items()}
+                loss, vals = float(total.detach()), {name: float(v.detach()) for name, v in parts.items()}
                 if log is not None:
-                    log(k, float(total.detach()), vals)
+                    log(k, loss, vals)
                 if progress:
                     rate = (k + 1 - first) / max(time.perf_counter() - start, 1e-9)
-                    pb.update(k + 1, loss=f"{float(total.detach()):.4g}", safe=f"{vals['safe']:.3g}",
+                    pb.update(k + 1, loss=f"{loss:.4g}", safe=f"{vals['safe']:.3g}",
                               unsafe=f"{vals['unsafe']:.3g}", decrease=f"{vals['decrease']:.3g}",
                               steps_s=f"{rate:.1f}")
             sig = signals.take()

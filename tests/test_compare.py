@@ -121,7 +121,7 @@ def test_an_interrupted_barrier_training_resumes_from_its_partial_checkpoint(tmp
     def train(d, log=lambda m: None):
         torch.manual_seed(cfg.seed)
         model = compare._barrier(cfg, system, "cpu")
-        compare._train_barrier(cfg, system, model, safe, settings, d, "cpu", log)
+        compare._train_barrier(cfg, system, model, safe, settings, d / "cbf.pt", "cpu", log)
         return model
 
     whole = train(tmp_path / "whole")

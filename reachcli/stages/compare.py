@@ -21,7 +21,7 @@ import torch
 from reachcli import cbf, rng
 from reachcli import verify as ver
 from reachcli.artifacts import provenance, read_json, read_labels, write_json
-from reachcli.checkpoint import load_checkpoint
+from reachcli.checkpoint import load_checkpoint, partial_path
 from reachcli.config import Config
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.files import atomic_buffer, write_bytes
@@ -108,10 +108,10 @@ def _cbf_settings(cfg: Config) -> dict:
             "batch": cfg.train.data_points, "seed": cfg.seed}
 
 
-def _train_barrier(cfg: Config, system, model, safe: torch.Tensor, settings: dict, d: Path, device, log) -> float:
-    """Train the barrier, checkpointing to ``d/cbf.pt.partial`` every ``train.checkpoint_every`` steps and on
+def _train_barrier(cfg: Config, system, model, safe: torch.Tensor, settings: dict, out: Path, device, log) -> float:
+    """Train the barrier, checkpointing to ``out``'s partial every ``train.checkpoint_every`` steps and on
     SIGINT/SIGTERM; a partial run with the same settings is resumed. Returns the training seconds of the run."""
-    partial = d / "cbf.pt.partial"
+    partial = partial_path(out)
     resume = None
     if partial.exists():
         state = torch.load(partial, map_location=device, weights_only=True)
@@ -154,11 +154,11 @@ def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
     else:
         if old is not None:
             log(f"neural_cbf: {path} was trained with other settings ({old.get('settings')}): training again")
-        seconds = _train_barrier(cfg, system, model, safe, settings, d, device, log)
+        seconds = _train_barrier(cfg, system, model, safe, settings, path, device, log)
         with atomic_buffer(path) as buf:
             torch.save({"kind": "cbf", "model": model.state_dict(), "system": cfg.system, "seconds": seconds,
                         "settings": settings}, buf)
-        (d / "cbf.pt.partial").unlink(missing_ok=True)
+        partial_path(path).unlink(missing_ok=True)
     vf = cbf.CBFValueFunction(model)
     vols = ver.volumes(system, vf, ver.Verified("empty"), cfg.verify.volume_samples, g, device)
     rate, n = _failure_rate(system, vf, cfg, g, device)
