@@ -248,8 +248,9 @@ def compare(make_config: Callable[[list[str]], Config], base: str | Path, method
             report = _verified(mc, model, d / output("verify"), gt, log)
             rows.append(_value_row(name, mc, model, report, float(load_checkpoint(model).get("seconds", 0.0)),
                                    device, g))
-    table = {**provenance(cfg, "compare", [base / output("verify")]), "budget_steps": budget(cfg),
-             "slice": next(iter(cfg.verify.slices), None), "rows": _merge(base / "compare.json", rows, cfg)}
+    merged = _merge(base / "compare.json", rows, cfg)
+    table = {**provenance(cfg, "compare", [r["model"] for r in merged]), "budget_steps": budget(cfg),
+             "slice": next(iter(cfg.verify.slices), None), "rows": merged}
     if gt is not None and cfg.verify.slices and (base / output("bootstrap")).exists():
         table["figure"] = str(figure(cfg, base, table, gt, base / "plots" / "compare_fig3.png"))
     write_json(base / "compare.json", table)
