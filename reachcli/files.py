@@ -6,16 +6,25 @@ target and renamed over it. A failed write (a full disk, a file-size limit) is t
 here, not inside the HDF5 library (which crashes when a write fails at close), and it leaves nothing
 behind. The host name in the temporary name lets a later run on any node tell whose file it finds:
 :func:`prepare` removes those of this host whose writer is no longer running.
+
+Inside a stage (:func:`exclusive`), :func:`prepare` also takes an advisory lock on its output,
+``.NAME.lock`` beside it, for as long as the stage runs: a second process making the same file (two
+jobs, or ``make`` beside a hand-run command) stops with one line naming the holder, before it trains
+into the same ``.partial``. The kernel drops the lock when its holder dies, even by SIGKILL.
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
+import functools
 import io
 import os
 import socket
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TypeVar
 
 from reachcli.errors import ReachError
 
@@ -83,7 +92,81 @@ def prepare(path: str | Path, folder: bool = False) -> Path:
         raise ReachError(f"{path}: cannot write there ({_why(e)})") from None
     if not folder:
         remove_stale(path)
+        _claim(path)
     return path
+
+
+# ---- one writer per output ------------------------------------------------------------------------
+_scopes: list[list[tuple[str, Path, int]]] = []  # per open exclusive scope: (key, lock file, fd) it claimed
+_held: set[str] = set()  # the outputs this process holds
+F = TypeVar("F", bound=Callable)
+
+
+def lock_path(path: str | Path) -> Path:
+    """The lock file of an output: ``.NAME.lock`` beside it."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.lock")
+
+
+def _claim(path: Path) -> None:
+    """Lock ``path`` for the innermost exclusive scope (rank 0 only; nothing outside a scope). A lock held by
+    another process is a ReachError naming it. Where the file system has no locks, the stage goes on without."""
+    if not _scopes or os.environ.get("RANK", "0") not in ("", "0"):
+        return
+    key = str(path.resolve())
+    if key in _held:
+        return
+    lock = lock_path(path)
+    while True:
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise ReachError(f"{path}: cannot write there ({_why(e)})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+            os.close(fd)
+            raise ReachError(f"{path}: {holder} is making it now; wait for that run to end, or write to another "
+                             f"file (--out)") from None
+        except OSError:  # no flock here (some network file systems): no guard, as before
+            os.close(fd)
+            return
+        try:
+            if os.fstat(fd).st_ino == os.stat(lock).st_ino:
+                break  # else the last holder removed the file between our open and our lock: open it afresh
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"reach (pid {os.getpid()} on {socket.gethostname()}, since "
+                  f"{time.strftime('%Y-%m-%d %H:%M:%S')})\n".encode(), 0)
+    _scopes[-1].append((key, lock, fd))
+    _held.add(key)
+
+
+@contextlib.contextmanager
+def exclusive_scope() -> Iterator[None]:
+    """The outputs :func:`prepare` checks inside this block stay locked until it ends."""
+    _scopes.append([])
+    try:
+        yield
+    finally:
+        for key, lock, fd in reversed(_scopes.pop()):
+            with contextlib.suppress(OSError):
+                lock.unlink()  # while still holding it: a waiter that opened it sees a new file and retries
+            os.close(fd)
+            _held.discard(key)
+
+
+def exclusive(fn: F) -> F:
+    """A stage whose outputs are locked against other processes while it runs (see :func:`exclusive_scope`)."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with exclusive_scope():
+            return fn(*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
 
 
 def write_bytes(path: str | Path, data: bytes | memoryview) -> Path:

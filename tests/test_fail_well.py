@@ -243,6 +243,59 @@ def test_temporary_names_carry_host_and_pid(tmp_path):
     assert name == f".a.h5.tmp-{files.HOST}-{os.getpid()}"
 
 
+# ---- 4b. one writer per output ------------------------------------------------------------------------
+@pytest.mark.slow
+def test_a_second_run_on_the_same_output_stops_in_one_line_and_leaves_the_first_alone(tmp_path, chain):
+    """Two pretrain runs on one --out: the second names the first's pid and touches nothing; once the first
+    is stopped, its lock is gone and the same command resumes from its partial."""
+    out = tmp_path / "p.pt"
+    partial = Path(str(out) + ".partial")
+    args = ["pretrain", *SMOKE, "--input", chain["boot"], "--out", out, "--set", "pretrain.steps=10000000",
+            "--set", "train.log_every=1", "--set", "train.checkpoint_every=5"]
+    first = _start(args, tmp_path / "err1")
+    try:
+        _wait_for(lambda: partial.exists(), first, "the first partial checkpoint")
+        r = reach(*args)
+        assert r.returncode == 2 and first.poll() is None
+        line = error_line(r)
+        assert line.startswith(f"reach: error: {out}: reach (pid {first.pid} on ") and "--out" in line, line
+        assert "resuming" not in r.stderr  # it stopped before reading the partial
+    finally:
+        first.send_signal(signal.SIGTERM)
+        assert first.wait(60) == 143
+    assert not files.lock_path(out).exists()
+    again = _start(args, tmp_path / "err3")
+    try:
+        _wait_for(lambda: "resuming" in (tmp_path / "err3").read_text(), again, "the resume")
+    finally:
+        again.send_signal(signal.SIGTERM)
+        assert again.wait(60) == 143
+    assert not files.lock_path(out).exists()
+
+
+def test_a_killed_holder_frees_its_output_and_one_process_may_nest(tmp_path):
+    out = tmp_path / "a.h5"
+    code = ("import os, signal, sys; from reachcli import files\n"
+            "with files.exclusive_scope():\n    files.prepare(sys.argv[1]); os.kill(os.getpid(), signal.SIGKILL)")
+    r = subprocess.run([sys.executable, "-c", code, str(out)], env=env(), cwd=ROOT)
+    assert r.returncode == -signal.SIGKILL and files.lock_path(out).exists()  # the file stays, its lock does not
+    with files.exclusive_scope():
+        files.prepare(out)
+        assert f"pid {os.getpid()}" in files.lock_path(out).read_text()
+        with files.exclusive_scope():
+            files.prepare(out)  # the same process again (a stage inside a stage): no conflict with itself
+        assert files.lock_path(out).exists()  # the inner scope did not take it, so it does not free it
+        code = ("import sys; from reachcli import files, errors\n"
+                "try:\n    with files.exclusive_scope(): files.prepare(sys.argv[1])\n"
+                "except errors.ReachError as e: print(e)")
+        r = subprocess.run([sys.executable, "-c", code, str(out)], env=env(), cwd=ROOT, capture_output=True,
+                           text=True)
+        assert r.stdout.startswith(f"{out}: reach (pid {os.getpid()} on "), r.stdout
+    assert list(tmp_path.iterdir()) == []
+    files.prepare(out)  # outside a stage: no lock, nothing left behind
+    assert list(tmp_path.iterdir()) == []
+
+
 # ---- 5. strict JSON ------------------------------------------------------------------------------------
 def _refuse(c):
     raise ValueError(f"non-standard JSON constant {c}")

@@ -24,7 +24,7 @@ from reachcli.artifacts import provenance, read_json, read_labels, write_json
 from reachcli.checkpoint import load_checkpoint, partial_path
 from reachcli.config import Config
 from reachcli.errors import ArgumentError, ReachError
-from reachcli.files import atomic_buffer, write_bytes
+from reachcli.files import atomic_buffer, exclusive_scope, write_bytes
 from reachcli.files import prepare as files_prepare
 from reachcli.load import load_value_function
 from reachcli.model import ModelConfig
@@ -147,18 +147,20 @@ def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
     model = _barrier(cfg, system, device)
     settings = _cbf_settings(cfg)
     path = d / "cbf.pt"
-    old = torch.load(path, map_location=device, weights_only=True) if path.exists() else None
-    if old is not None and old.get("settings") == settings:
-        model.load_state_dict(old["model"])  # trained before with these settings: reuse, as the other methods
-        seconds = float(old["seconds"])
-    else:
-        if old is not None:
-            log(f"neural_cbf: {path} was trained with other settings ({old.get('settings')}): training again")
-        seconds = _train_barrier(cfg, system, model, safe, settings, path, device, log)
-        with atomic_buffer(path) as buf:
-            torch.save({"kind": "cbf", "model": model.state_dict(), "system": cfg.system, "seconds": seconds,
-                        "settings": settings}, buf)
-        partial_path(path).unlink(missing_ok=True)
+    with exclusive_scope():  # one process trains it: a second one stops here, naming the first
+        files_prepare(path)
+        old = torch.load(path, map_location=device, weights_only=True) if path.exists() else None
+        if old is not None and old.get("settings") == settings:
+            model.load_state_dict(old["model"])  # trained before with these settings: reuse, as the other methods
+            seconds = float(old["seconds"])
+        else:
+            if old is not None:
+                log(f"neural_cbf: {path} was trained with other settings ({old.get('settings')}): training again")
+            seconds = _train_barrier(cfg, system, model, safe, settings, path, device, log)
+            with atomic_buffer(path) as buf:
+                torch.save({"kind": "cbf", "model": model.state_dict(), "system": cfg.system, "seconds": seconds,
+                            "settings": settings}, buf)
+            partial_path(path).unlink(missing_ok=True)
     vf = cbf.CBFValueFunction(model)
     vols = ver.volumes(system, vf, ver.Verified("empty"), cfg.verify.volume_samples, g, device)
     rate, n = _failure_rate(system, vf, cfg, g, device)

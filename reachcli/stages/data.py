@@ -20,7 +20,7 @@ from reachcli.artifacts import (
 )
 from reachcli.config import Config
 from reachcli.errors import ArgumentError, ReachError
-from reachcli.files import prepare
+from reachcli.files import exclusive, prepare
 from reachcli.labels import mpc
 from reachcli.labels.bootstrap import bootstrap_labels
 from reachcli.progress import bar
@@ -40,6 +40,7 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
     return i, n
 
 
+@exclusive
 def gen_mpc(config: Config, out: str | Path, shard: tuple[int, int] | None = None) -> Path:
     """Alg. 1: MPC labels ``(t, x, V)`` with their optimal trajectories; shard i of n if asked."""
     system = build_system(config)
@@ -76,12 +77,14 @@ def gen_mpc(config: Config, out: str | Path, shard: tuple[int, int] | None = Non
     return write_labels(out, labels)
 
 
+@exclusive
 def merge(files: list[str | Path], out: str | Path) -> Path:
     """The shards i/n of one gen-mpc run joined into the label set the unsharded run makes."""
     prepare(out)
     return write_labels(out, merge_labels(files))
 
 
+@exclusive
 def bootstrap(config: Config, inp: str | Path, out: str | Path) -> Path:
     """Remark 2: labels along each optimal trajectory of a gen-mpc label set."""
     system = build_system(config)
@@ -117,6 +120,7 @@ def has_ground_truth(config: Config) -> bool:
     return system.state_dim <= 4
 
 
+@exclusive
 def ground_truth(config: Config, out: str | Path) -> Path:
     """Grid HJB-VI solution (up to 4 dimensions), or the exact solution by decomposition into 2-D pairs."""
     from reachcli import decomposition as dcp

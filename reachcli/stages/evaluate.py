@@ -24,6 +24,7 @@ def same_system(path, vf: ValueFunction, system: System, what: str) -> None:
         raise ReachError(f"{path}: {what} of {vf.system.name!r}, not of the config's {system.name!r}")
 
 
+@files.exclusive
 def verify(config: Config, model_path: str | Path, out: str | Path, method: str | None = None,
            ground_truth_path: str | Path | None = None, log=print) -> dict:
     """The verified set of a learned V, its recovered volume, the conformal curve (and metrics against a truth)."""

@@ -74,6 +74,7 @@ def _write_shared(path: Path, make) -> None:
         distributed.on_main(lambda: write_labels(path, labels))
 
 
+@files.exclusive
 def pretrain(config: Config, inp: str | Path, out: str | Path) -> Path:
     """Alg. 2 lines 1-4: supervised fit of V_theta to a label set; resumes an interrupted run."""
     system, device, out, model, opt, gen, ck = _setup(config, out, "pretrain", config.train.lr)
@@ -88,6 +89,7 @@ def pretrain(config: Config, inp: str | Path, out: str | Path) -> Path:
     return _finish(out)
 
 
+@files.exclusive
 def curriculum(config: Config, inp: str | Path | None, init: str | Path | None, out: str | Path,
                from_time: float | None = None, to_time: float | None = None) -> Path:
     """Alg. 2 lines 5-16, or one segment of it (``from_time`` > ``to_time``), refining labels in process.
@@ -153,6 +155,7 @@ def curriculum(config: Config, inp: str | Path | None, init: str | Path | None, 
     return _finish(out)
 
 
+@files.exclusive
 def refine(config: Config, init: str | Path, out: str | Path, time_: float | None = None) -> Path:
     """Standalone refinement: a checkpoint and a window start -> new labels (what curriculum does in process)."""
     from reachcli.load import load_value_function
@@ -170,6 +173,7 @@ def refine(config: Config, init: str | Path, out: str | Path, time_: float | Non
     return write_labels(out, policy.refinement_labels(config, system, vf, t_now, index, device, [str(init)]))
 
 
+@files.exclusive
 def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
     """Alg. 2 lines 17-18: PDE + lambda x FP-weighted data loss at t = 0, on learned-policy labels."""
     fc = config.finetune
