@@ -236,7 +236,8 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
             empty = True
             rounds.append({"round": r + 1, "delta": None if whole else level, "drawn": drawn, "samples": 0,
                            "violations": None})
-            log(f"round {r + 1}: fewer than {n:,} states above {where} in {drawn:,} draws: the verified set is empty")
+            side = "above" if system.mode == "avoid" else "below"  # the set is V > delta, or V < delta for reach
+            log(f"round {r + 1}: fewer than {n:,} states {side} {where} in {drawn:,} draws: the verified set is empty")
             break
         v = vf.value(torch.zeros(n, device=device), x)
         bad = violations(system, vf, x, cfg)

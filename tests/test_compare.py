@@ -52,6 +52,7 @@ def test_compare_end_to_end_on_the_smoke_profile(tmp_path):
     for name in ("vanilla", "distillation"):
         rep = json.loads((b / "compare" / name / "verify.json").read_text())
         assert rows[name]["recovered_volume"] == rep["recovered_volume"] and rows[name]["mse"] is not None
+        assert rows[name]["recovered_of_true"] == rep["ground_truth"]["recovered_of_true"]
     cbf = rows["neural_cbf"]
     assert cbf["recovered_volume"] is None and cbf["mse"] is None and 0 <= cbf["learned_volume"] <= 1
     assert all(r["rollout_samples"] in (0, 500) for r in rows.values())
@@ -66,6 +67,8 @@ def test_compare_end_to_end_on_the_smoke_profile(tmp_path):
     (case / "compare.json").write_text((b / "compare.json").read_text())
     lines = compare.gather(tmp_path / "all", "smoke").splitlines()
     assert len(lines) == 2 + 4 and "| drone2d | vanilla |" in lines[3] and "0.00 (MSE 7.81)" in lines[3]
+    of_true = f"{100 * mine['ground_truth']['recovered_of_true']:.2f}% of the true set"
+    assert of_true in lines[2] and of_true in md[2]  # the proposed row, in the paper's unit for pubsub
     # a rerun of one method reuses its barrier and gives its row again (each method has its own random stream)
     cbf_pt = b / "compare" / "neural_cbf" / "cbf.pt"
     stamp = cbf_pt.stat().st_mtime_ns

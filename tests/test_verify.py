@@ -277,6 +277,25 @@ def test_an_empty_verified_set_holds_no_guarantee():
     assert vols["recovered_volume"] == 0.0 and vols["learned_volume"] == 1.0
 
 
+class Flat(Boundary):
+    """V = 1 everywhere (and no gradient): every violator sits at V = 1."""
+
+    def value(self, t, x):
+        return torch.ones(torch.as_tensor(x).shape[0], dtype=torch.float64)
+
+
+@pytest.mark.parametrize("mode, side", [("avoid", "above"), ("reach", "below")])
+def test_an_empty_set_is_logged_on_its_own_side_of_delta(mode, side):
+    """A flat V's violators all sit at V = 1, so no state lies strictly inside {V > 1} (avoid) or {V < 1}
+    (reach): the log names the side the verified set is on."""
+    from toy_systems import DoubleIntegrator
+
+    s, said = DoubleIntegrator(mode), []
+    res = ver.scenario(s, Flat(s), small(), torch.Generator().manual_seed(0), "cpu", log=said.append)
+    assert res["verified"].kind == "empty"
+    assert any(f"states {side} delta 1 in" in m and "the verified set is empty" in m for m in said), said
+
+
 @pytest.mark.parametrize("key", ["verify.dt", "finetune.dt"])
 def test_a_step_that_does_not_divide_the_horizon_is_refused(key):
     """T = 1.2: dt 0.007 is 171.4 steps; the rollouts would cover [0, 1.197] or [0, 1.204] instead of [0, T]."""

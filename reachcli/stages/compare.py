@@ -80,6 +80,7 @@ def _value_row(method: str, cfg: Config, model: Path, report: dict, seconds: flo
     return {"method": method, "learned_volume": report["learned_volume"],
             "recovered_volume": report["recovered_volume"], "verified_set": report["verified_set"],
             "delta": report["delta"], "mse": (report.get("ground_truth") or {}).get("mse"),
+            "recovered_of_true": (report.get("ground_truth") or {}).get("recovered_of_true"),
             "rollout_failure_rate": rate, "rollout_samples": n, "train_seconds": seconds,
             "slice_learned": first["learned_volume"] if first else None,
             "slice_recovered": first["recovered_volume"] if first else None, "model": str(model),
@@ -169,7 +170,8 @@ def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
         if first else None
     log(f"neural_cbf: learned volume {100 * vols['learned_volume']:.2f}% in {seconds:.0f} s")
     return {"method": "neural_cbf", "learned_volume": vols["learned_volume"], "recovered_volume": None,
-            "verified_set": None, "delta": None, "mse": None, "rollout_failure_rate": rate, "rollout_samples": n,
+            "verified_set": None, "delta": None, "mse": None, "recovered_of_true": None,
+            "rollout_failure_rate": rate, "rollout_samples": n,
             "train_seconds": seconds, "slice_learned": sl["learned_volume"] if sl else None,
             "slice_recovered": None, "model": str(path), "config_digest": cfg.digest()}
 
@@ -285,6 +287,12 @@ def _pct(v) -> str:
     return "-" if v is None else f"{100 * v:.2f}%"
 
 
+def _recovered(r: dict) -> str:
+    """The recovered volume, and with a ground truth its share of the true set (the paper's unit for pubsub)."""
+    of_true = r.get("recovered_of_true")  # absent from tables written before it was a column
+    return _pct(r["recovered_volume"]) + (f" ({_pct(of_true)} of the true set)" if of_true is not None else "")
+
+
 def format_table(table: dict) -> str:
     """Table II as markdown: learned and recovered volumes, MSE, own-controller failures, training time."""
     sl = table.get("slice")
@@ -293,7 +301,7 @@ def format_table(table: dict) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in table["rows"]:
         mse = "-" if r["mse"] is None else f"{r['mse']:.4f}"
-        cells = [r["method"], _pct(r["learned_volume"]), _pct(r["recovered_volume"]),
+        cells = [r["method"], _pct(r["learned_volume"]), _recovered(r),
                  *([f"{_pct(r['slice_learned'])} / {_pct(r['slice_recovered'])}"] if sl else []), mse,
                  _pct(r["rollout_failure_rate"]), f"{r['train_seconds']:.0f}"]
         lines.append("| " + " | ".join(cells) + " |")
@@ -313,7 +321,7 @@ def gather(root: str | Path, profile: str) -> str:
         case = path.parent.parent.name
         for r in table["rows"]:
             mse = "-" if r["mse"] is None else f"{r['mse']:.4f}"
-            lines.append(f"| {case} | {r['method']} | {_pct(r['learned_volume'])} | {_pct(r['recovered_volume'])} | "
+            lines.append(f"| {case} | {r['method']} | {_pct(r['learned_volume'])} | {_recovered(r)} | "
                          f"{mse} | {_pct(r['rollout_failure_rate'])} | {r['train_seconds']:.0f} | "
                          f"{PAPER.get(case, {}).get(r['method'], '')} |")
     return "\n".join(lines)
