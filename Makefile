@@ -2,6 +2,7 @@
 PROFILE ?= cpu
 DEVICE ?= cpu
 SEED ?=
+TEST_WORKERS ?= auto# pytest-xdist workers: one per core
 PYTHON ?= python3
 VENV := .venv
 REACH := $(VENV)/bin/reach
@@ -25,12 +26,12 @@ $(STAMP): pyproject.toml
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
-test: $(STAMP)
+test: $(STAMP)  # the tests run on every core (pytest-xdist); TEST_WORKERS=0 runs them in this process
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/pytest
+	$(VENV)/bin/pytest -n $(TEST_WORKERS) --dist worksteal
 
-test-fast: $(STAMP)  # everything but the end-to-end pipelines (marked slow): under a minute
-	$(VENV)/bin/pytest -m "not slow"
+test-fast: $(STAMP)  # everything but the end-to-end pipelines (marked slow)
+	$(VENV)/bin/pytest -n $(TEST_WORKERS) --dist worksteal -m "not slow"
 
 # ---- the case studies --------------------------------------------------------------------------
 # Pattern rules over artifacts/<case>/<profile>/: the case names its config (pipelines/<case>.yaml, or
