@@ -152,21 +152,28 @@ def test_an_interrupted_barrier_training_resumes_from_its_partial_checkpoint(tmp
 
 
 class _ExactDoubleIntegrator(torch.nn.Module):
-    """The double integrator's exact avoid value plus theta * (T - t) sin(3 x1): exact at theta = 0, and
-    with the network's interface (``system``, ``x_mid``, ``value_and_grads``) so a training step can take it."""
+    """The double integrator's exact value plus theta * (T - t) sin(3 x1): exact at theta = 0, and with the
+    network's interface (``system``, ``x_mid``, ``value_and_grads``) so a training step can take it. Reach
+    (target x1 <= 0): full braking u = -1 gives x1 + x2 s - s^2 / 2, concave in s, so its minimum over the
+    remaining tau = T - t is at an end: V = min(x1, x1 + x2 tau - tau^2 / 2)."""
 
-    def __init__(self, theta: float) -> None:
+    def __init__(self, theta: float, mode: str = "avoid") -> None:
         super().__init__()
         from toy_systems import DoubleIntegrator
 
-        self.system = DoubleIntegrator("avoid")
+        self.system = DoubleIntegrator(mode)
         self.theta = torch.nn.Parameter(torch.tensor(theta))
         self.register_buffer("x_mid", torch.zeros(2))
 
     def forward(self, t, x):
         from test_losses import analytic_di
 
-        return analytic_di(t, x, self.system.horizon) + self.theta * (self.system.horizon - t) * torch.sin(3 * x[:, 0])
+        tau = self.system.horizon - t
+        if self.system.mode == "avoid":
+            exact = analytic_di(t, x, self.system.horizon)
+        else:
+            exact = torch.minimum(x[:, 0], x[:, 0] + x[:, 1] * tau - tau**2 / 2)
+        return exact + self.theta * tau * torch.sin(3 * x[:, 0])
 
     def value_and_grads(self, t, x):
         t, x = t.detach().requires_grad_(True), x.detach().requires_grad_(True)
@@ -175,9 +182,11 @@ class _ExactDoubleIntegrator(torch.nn.Module):
         return v, dvdt, dvdx
 
 
-def test_the_vanilla_loss_vanishes_on_the_exact_value_and_only_there():
+@pytest.mark.parametrize("mode", ["avoid", "reach"])
+def test_the_vanilla_loss_vanishes_on_the_exact_value_and_only_there(mode):
     """Vanilla's training step (the curriculum with its overrides: PDE only, no labels) on the exact value: zero
-    loss and zero gradient; off it by a representable term, a positive loss whose gradient points back."""
+    loss and zero gradient; off it by a representable term, a positive loss whose gradient points back. Reach
+    too: pubsub's vanilla row is the only reach problem the comparison trains."""
     from reachcli.checkpoint import TrainState
     from reachcli.train import train_step
 
@@ -190,7 +199,7 @@ def test_the_vanilla_loss_vanishes_on_the_exact_value_and_only_there():
             return super().step(closure)
 
     def step(theta):
-        model = _ExactDoubleIntegrator(theta)
+        model = _ExactDoubleIntegrator(theta, mode)
         opt = Seen(model.parameters(), lr=0.0)
         res = train_step(model, opt, cfg, TrainState(phase="curriculum"), None, 0.0, torch.Generator().manual_seed(0))
         return res, opt.grad
