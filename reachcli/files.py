@@ -97,8 +97,7 @@ def prepare(path: str | Path, folder: bool = False) -> Path:
 
 
 # ---- one writer per output ------------------------------------------------------------------------
-_scopes: list[list[tuple[str, Path, int]]] = []  # per open exclusive scope: (key, lock file, fd) it claimed
-_held: set[str] = set()  # the outputs this process holds
+_scopes: list[list[tuple[str, Path, int]]] = []  # per open exclusive scope: (output, lock file, fd) it claimed
 F = TypeVar("F", bound=Callable)
 
 
@@ -111,10 +110,10 @@ def lock_path(path: str | Path) -> Path:
 def _claim(path: Path) -> None:
     """Lock ``path`` for the innermost exclusive scope (rank 0 only; nothing outside a scope). A lock held by
     another process is a ReachError naming it. Where the file system has no locks, the stage goes on without."""
-    if not _scopes or os.environ.get("RANK", "0") not in ("", "0"):
+    if not _scopes or os.environ.get("RANK", "0") not in ("", "0"):  # distributed.rank(), without torch
         return
     key = str(path.resolve())
-    if key in _held:
+    if any(key == held for scope in _scopes for held, _, _ in scope):  # this process has it already
         return
     lock = lock_path(path)
     while True:
@@ -142,7 +141,6 @@ def _claim(path: Path) -> None:
     os.pwrite(fd, f"reach (pid {os.getpid()} on {socket.gethostname()}, since "
                   f"{time.strftime('%Y-%m-%d %H:%M:%S')})\n".encode(), 0)
     _scopes[-1].append((key, lock, fd))
-    _held.add(key)
 
 
 @contextlib.contextmanager
@@ -152,11 +150,10 @@ def exclusive_scope() -> Iterator[None]:
     try:
         yield
     finally:
-        for key, lock, fd in reversed(_scopes.pop()):
+        for _, lock, fd in reversed(_scopes.pop()):
             with contextlib.suppress(OSError):
                 lock.unlink()  # while still holding it: a waiter that opened it sees a new file and retries
             os.close(fd)
-            _held.discard(key)
 
 
 def exclusive(fn: F) -> F:

@@ -77,10 +77,10 @@ def _value_row(method: str, cfg: Config, model: Path, report: dict, seconds: flo
     vf = load_value_function(model, device=device)
     rate, n = _failure_rate(system, vf, cfg, g, device)
     first = next(iter(report["slices"].values()), None)
+    truth = report.get("ground_truth") or {}
     return {"method": method, "learned_volume": report["learned_volume"],
             "recovered_volume": report["recovered_volume"], "verified_set": report["verified_set"],
-            "delta": report["delta"], "mse": (report.get("ground_truth") or {}).get("mse"),
-            "recovered_of_true": (report.get("ground_truth") or {}).get("recovered_of_true"),
+            "delta": report["delta"], "mse": truth.get("mse"), "recovered_of_true": truth.get("recovered_of_true"),
             "rollout_failure_rate": rate, "rollout_samples": n, "train_seconds": seconds,
             "slice_learned": first["learned_volume"] if first else None,
             "slice_recovered": first["recovered_volume"] if first else None, "model": str(model),
