@@ -141,15 +141,20 @@ def hamiltonian_rate(
     system: System, states: torch.Tensor, v: torch.Tensor, spacings: list[float], alpha: torch.Tensor,
     scheme: str, active: list[int], periodic: tuple[bool, ...] = (),
 ) -> torch.Tensor:
-    """dV/ds = H(x, (p- + p+)/2) + sum_i alpha_i (p+_i - p-_i)/2 (s = time-to-go)."""
-    p_mean = torch.zeros_like(states)
-    diss = torch.zeros_like(v)
+    """dV/ds = H(x, (p- + p+)/2) + sum_i alpha_i (p+_i - p-_i)/2 (s = time-to-go).
+
+    The costate is stacked from its columns, not written into a zeros buffer: under ``torch.compile`` (2.13,
+    inductor, CPU) the in-place column writes ``p[..., i] = ...`` followed by the derived Hamiltonian's
+    ``(p * f0).sum(-1)`` miscompiled in the second stage of the RK3 step (drone2d's truth off by up to 24).
+    """
+    zero = torch.zeros_like(v)
+    cols = [zero] * states.shape[-1]
+    diss = zero
     for i in active:
         left, right = upwind_derivatives(v, i, spacings[i], scheme, bool(periodic and periodic[i]))
-        p_mean[..., i] = 0.5 * (left + right)
-        a = alpha[..., i]
-        diss = diss + 0.5 * a * (right - left)
-    return system.hamiltonian(states, p_mean) + diss
+        cols[i] = 0.5 * (left + right)
+        diss = diss + 0.5 * alpha[..., i] * (right - left)
+    return system.hamiltonian(states, torch.stack(cols, -1)) + diss
 
 
 def max_step(alpha: torch.Tensor, spacings: list[float], cfl: float) -> float:
