@@ -16,6 +16,7 @@ from typing import Annotated
 
 import typer
 
+from reachcli.certificate import certificate
 from reachcli.config import Config, default_config_path, load_config, profiles_of
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.pipeline import case_folder, output, write_stamps
@@ -255,8 +256,9 @@ def verify_cmd(
     if r["verified_set"] == "empty" and case.profile == "smoke" and _main_rank():
         typer.echo("  (an empty verified set is expected at smoke size: the smoke profile trains for seconds to test "
                    "that the chain runs; --profile cpu trains a real one)")
-    _done(path, f"verified set {r['verified_set']}, delta {r['delta']}, recovered volume "
-                f"{100 * r['recovered_volume']:.2f}%")
+    cert = certificate(r)
+    _done(path, f"verified set: {cert.text()}" + (f", recovered volume {100 * r['recovered_volume']:.2f}%"
+                                                   if cert.kind != "failed" else ""))
 
 
 @app.command("filter")
@@ -281,7 +283,7 @@ def filter_cmd(
     fc = case.cfg.filter
     r = flt.run_filter(case.cfg, model, path, fc.episodes, fc.filters, fc.horizon, fc.dt,
                        log=lambda m: typer.echo(m, err=True), verify_json=verify_json, gamma=fc.gamma,
-                       threshold=fc.threshold, latency_samples=fc.latency_samples)
+                       threshold=fc.threshold, margin=fc.margin, latency_samples=fc.latency_samples)
     typer.echo(format_filter(r))
     _done(path, f"{len(r['filters'])} filters x {r['episodes']} episodes of {r['horizon_s']:g} s")
 

@@ -223,7 +223,8 @@ class FilterConfig:
     filters: list[Literal["none", "switch", "blend", "mpc"]] = field(
         default_factory=lambda: ["none", "switch", "blend", "mpc"])
     gamma: PosFloat = 1.0  # the blending filter's grad V . f >= -gamma V (the paper's gamma = 1)
-    threshold: float = 0.0  # switch / mpc: the safe control where the value is below this
+    threshold: float | None = None  # the level the filters keep V above; None: the verified delta + margin
+    margin: float = 0.0  # added to the verified delta (or to 0, the learned set's level) when threshold is None
     latency_samples: PosInt = 100  # single states timed per filter (median and 99th percentile)
 
 

@@ -6,12 +6,17 @@ from __future__ import annotations
 from pathlib import Path
 
 from reachcli.artifacts import read_attrs, read_json
+from reachcli.certificate import certificate
 from reachcli.errors import ReachError
 from reachcli.pipeline import STAGES, output
 
 
 def _set_text(r: dict) -> str:
     kind = r.get("verified_set")
+    cert = certificate(r)
+    if cert.kind == "failed":
+        stopped = f"; the rounds stopped at delta = {r['delta']:.5f}" if r.get("delta") is not None else ""
+        return f"not verified: {cert.reason}{stopped}"
     if kind == "whole_box":
         return "the whole box (no rollout failed)"
     if kind == "empty":
@@ -30,13 +35,18 @@ def curve_at(r: dict, eps: float) -> dict | None:
 def format_report(r: dict) -> str:
     """The printed table of a verify.json."""
     good = r.get("good_set", "safe")
+    failed = certificate(r).kind == "failed"
+
+    def pct(value: float, digits: int = 2) -> str:
+        return "- (not verified)" if failed else f"{100 * value:.{digits}f}%"
+
     rows = [("method", r["method"]), ("epsilon / beta", f"{r['epsilon']:g} / {r['beta']:g}"),
             ("verified set", _set_text(r)), ("guarantee holds", r.get("guarantee_holds")),
             *([("rounds converged", "no: the last round still had violations; delta moved to their worst, "
                                     "which only the re-check tested")]
               if r.get("converged") is False and r.get("verified_set") != "empty" else []),
             ("learned volume", f"{100 * r['learned_volume']:.2f}%"),
-            ("recovered volume", f"{100 * r['recovered_volume']:.2f}%")]
+            ("recovered volume", pct(r["recovered_volume"]))]
     for rd in r.get("rounds", []):
         where = "whole box" if rd["delta"] is None else f"delta {rd['delta']:.4g}"
         if rd["violations"] is None:
@@ -59,14 +69,14 @@ def format_report(r: dict) -> str:
     gt = r.get("ground_truth")
     if gt:
         rows += [("MSE vs truth", f"{gt['mse']:.4f}"), (f"true {good} volume", f"{100 * gt['true_volume']:.2f}%"),
-                 (f"recovered of true {good}", f"{100 * gt['recovered_of_true']:.2f}%"),
-                 ("FP rate", f"{100 * gt['fp_rate']:.3f}% of the verified set"),
-                 ("FN rate", f"{100 * gt['fn_rate']:.2f}% of the truly {good} states")]
+                 (f"recovered of true {good}", pct(gt["recovered_of_true"])),
+                 ("FP rate", pct(gt["fp_rate"], 3) + ("" if failed else " of the verified set")),
+                 ("FN rate", pct(gt["fn_rate"]) + ("" if failed else f" of the truly {good} states"))]
     for name, sl in r.get("slices", {}).items():
-        txt = f"recovered {100 * sl['recovered_volume']:.2f}%, learned {100 * sl['learned_volume']:.2f}%"
+        txt = f"recovered {pct(sl['recovered_volume'])}, learned {100 * sl['learned_volume']:.2f}%"
         if "ground_truth" in sl:
             g = sl["ground_truth"]
-            txt += f", true {100 * g['true_volume']:.2f}%, MSE {g['mse']:.4f}, FP {100 * g['fp_rate']:.3f}%"
+            txt += f", true {100 * g['true_volume']:.2f}%, MSE {g['mse']:.4f}, FP {pct(g['fp_rate'], 3)}"
         rows.append((f"slice {name}", txt))
     rows.append(("time", f"{r['seconds']:.1f} s"))
     w = max(len(k) for k, _ in rows)
@@ -102,7 +112,7 @@ def summary(folder: str | Path) -> str:
         else:
             r = read_json(path)
             sec = float(r.get("seconds", 0.0))
-            extra = f"{r.get('method')}, verified set {r.get('verified_set')}, delta {r.get('delta')}"
+            extra = f"{r.get('method')}, verified set: {certificate(r).text()}"
         total += sec
         rows.append((st.name, sec, extra))
     lines = [f"{'stage':<14} {'seconds':>9}  detail"]

@@ -9,7 +9,8 @@ verified closed loop does, :func:`reachcli.rollout.policy_step`), the dynamics a
 * ``switch`` (least restrictive): the learned safe control where ``V(x, t) < threshold``, else the nominal.
 * ``blend`` (Borquez et al. 2024, CBF-QP style): the box control closest to the nominal that keeps
   ``grad V . f(x, u) >= -gamma (V - threshold)``; dV/dt is left out on purpose (a horizon-T value used over
-  long episodes). Where no box control meets it, the box control that maximises ``grad V . f``.
+  long episodes). Where no box control meets it, the box control that maximises ``grad V . f``; where grad V
+  gives no direction at all (G^T grad V = 0) below the level, the learned safe control, as ``switch``.
 * :class:`MPCFilter` (``mpc``): ``switch`` with V replaced by the online sampling MPC's estimate (Alg. 1).
 """
 
@@ -123,12 +124,20 @@ class SafetyFilter:
         level = -self.gamma * (v.to(torch.float64) - self.threshold)
         a, b = half_space(s, xd, p, level, ud)
         meets = (a * ud).sum(-1) >= b
-        self.last_intervened, self.last_value = ~meets, v.to(x.dtype)
+        self.last_value = v.to(x.dtype)
         if bool(meets.all()):
+            self.last_intervened = ~meets
             return u0
         lo, hi = s.control_box(xd)
         u, _ = project(u_nominal.to(torch.float64), a, b, lo, hi)
-        return torch.where(meets.unsqueeze(-1), u0, s.clamp_control(x, u.to(x.dtype)))
+        u = torch.where(meets.unsqueeze(-1), u0, s.clamp_control(x, u.to(x.dtype)))
+        # where grad V gives no direction (a = 0) below the level, no control moves grad V . f: the safe control,
+        # as switch does
+        flat = ~meets & (a == 0).all(-1) & (v < self.threshold)
+        if bool(flat.any()):
+            u[flat] = s.clamp_control(x[flat], self.vf.safe_control(t[flat], xc[flat]).to(x.dtype))
+        self.last_intervened = (u != u0).any(-1)  # only where the control changed
+        return u
 
 
 class MPCFilter:

@@ -89,26 +89,30 @@ def exact_costs(z, vz, k, u, dt):
 
 
 def test_drone2d_exact_is_attained_and_never_beaten():
-    """No control sequence beats drone2d_exact (up to the sampling of l in time: (K + g) dt^2 / 8), and a deadbeat
-    feedback (the control that stops the drone in one step, clipped: brake flat out, then hover) attains it."""
+    """No control sequence beats drone2d_exact (up to the sampling of l in time: (K + g) dt^2 / 8); a deadbeat
+    feedback (brake flat out, then hover) attains it where that is optimal, and down-then-up thrust switched at
+    drone2d_switch's time attains it where the drone rises and cannot hover (0 < K < g)."""
+    from toy_systems import drone2d_switch
+
     g = torch.Generator().manual_seed(0)
     dt = 0.01
     for tau in (1.2, 0.5):
         n, h = 400, round(tau / dt)
         x = Drone2D().sample_states(n, g, dtype=torch.float64)
-        x[:, 2] = torch.tensor([0.0, 4.0, 9.8, 11.0, 12.0], dtype=torch.float64)[torch.randint(0, 5, (n,), generator=g)]
+        x[:, 2] = torch.tensor([0.0, 4.0, 9.8, 11.0, 12.0, 2.0, 7.0], dtype=torch.float64)[
+            torch.randint(0, 7, (n,), generator=g)]
         z, vz, k = x.unbind(-1)
         v = drone2d_exact(z, vz, k, tau)
-        keep = torch.isfinite(v)
-        assert 0.6 * n < int(keep.sum()) < n  # the closed forms cover most of the box, not all of it
-        z, vz, k, v = z[keep], vz[keep], k[keep], v[keep]
+        assert bool(torch.isfinite(v).all())
+        switched = (vz > 0) & (k > 0) & (k < 9.8)
+        assert 0.15 * n < int(switched.sum()) < 0.5 * n
         # 300 sequences for every state: i.i.d. uniform, constant, and bang-bang with a random switch
         rand = 2 * torch.rand(100, 1, h, generator=g, dtype=torch.float64) - 1
         const = (2 * torch.rand(100, 1, 1, generator=g, dtype=torch.float64) - 1).expand(-1, 1, h)
         first, second = (torch.randint(0, 2, (2, 100, 1, 1), generator=g) * 2 - 1).double()
         switch = torch.randint(0, h + 1, (100, 1, 1), generator=g)
         bang = torch.where(torch.arange(h) < switch, first, second)
-        u = torch.cat([rand, const, bang]).expand(-1, len(z), h)
+        u = torch.cat([rand, const, bang]).expand(-1, n, h)
         costs = exact_costs(z, vz, k, u, dt)
         assert float((costs - v).max()) <= 21.8 * dt**2 / 8 + 1e-9
         # the deadbeat feedback, step by step
@@ -119,7 +123,13 @@ def test_drone2d_exact_is_attained_and_never_beaten():
             acc = k * uu - 9.8
             zz, vv = zz + vv * dt + 0.5 * acc * dt**2, vv + acc * dt
             cost = torch.minimum(cost, c)
-        torch.testing.assert_close(cost, v, atol=21.8 * dt**2 / 2 + 21.8 * dt**2 / 8, rtol=0)
+        tol = 21.8 * dt**2 / 2 + 21.8 * dt**2 / 8
+        torch.testing.assert_close(cost[~switched], v[~switched], atol=tol, rtol=0)
+        # down-then-up at the switch time; the step holding the switch thrusts at its average
+        down = (drone2d_switch(z, vz, k, tau) / dt)[:, None] - torch.arange(h, dtype=torch.float64)
+        seq = (1 - 2 * down.clamp(0, 1))[switched]
+        torch.testing.assert_close(exact_costs(z[switched], vz[switched], k[switched], seq, dt), v[switched],
+                                   atol=tol, rtol=0)
 
 
 def drone2d_grid(grid, domain):
@@ -135,13 +145,11 @@ def grid_errors(vf, points):
 
 
 def slice_errors(vf, k, t, n=3000):
-    """|grid - exact| on random box states of one K slice where a closed form holds."""
+    """|grid - exact| on random box states of one K slice."""
     g = torch.Generator().manual_seed(int(k * 10 + t * 100))
     x = Drone2D().sample_states(n, g, dtype=torch.float64)
     x[:, 2] = k
     exact = drone2d_exact(x[:, 0], x[:, 1], k, 1.2 - t)
-    keep = torch.isfinite(exact)
-    x, exact = x[keep], exact[keep]
     return (vf.value(torch.full((len(x),), t, dtype=torch.float64), x) - exact).abs()
 
 
@@ -161,7 +169,7 @@ def test_drone2d_closed_forms_on_a_coarse_grid():
     for k in (0.0, 6.0, 12.0):
         for t in (0.0, 0.6):
             e = slice_errors(vf, k, t)
-            assert float(e.mean()) < 0.04 and float(e.median()) < 0.005, (k, t, float(e.mean()), float(e.median()))
+            assert float(e.mean()) < 0.05 and float(e.median()) < 0.005, (k, t, float(e.mean()), float(e.median()))
 
 
 @pytest.mark.slow

@@ -159,7 +159,7 @@ def test_blend_is_the_closest_feasible_box_control():
             inside = bool(((u_nom[k] >= lo[k]) & (u_nom[k] <= hi[k])).all())
             assert not inside or torch.equal(u[k], u_nom[k])
             continue
-        assert filt.last_intervened[k]
+        assert bool(filt.last_intervened[k]) == (not torch.equal(u[k], u0[k]))  # counted where the control changed
         if best_box[k] < 0:
             cases["infeasible"] += 1
             assert float(h(x, u[k:k + 1], k)) == pytest.approx(float(best_box[k]), abs=1e-9)
@@ -230,7 +230,8 @@ def test_filters_refuse_reach_problems_and_unknown_kinds():
 def wall_starts(n=16, seed=0):
     s = WallRacer()
     vf = ExactDI(s)
-    x0 = stage.start_states(s, vf, n, 0.2, torch.Generator().manual_seed(seed), "cpu")
+    x0, kept, _ = stage.start_states(s, vf, n, 0.2, torch.Generator().manual_seed(seed), "cpu")
+    assert kept == n
     return s, vf, x0
 
 
@@ -322,7 +323,7 @@ def test_the_stage_writes_a_strict_json_report_and_a_plot(tmp_path):
 
     ck = write_exact_checkpoint(tmp_path / "v.h5")
     write_json(tmp_path / "verify.json", {"verified_set": "level", "delta": 0.25, "method": "scenario",
-                                          "system": "wall_racer"})
+                                          "system": "wall_racer", "guarantee_holds": True})
     cfg = load_config(None, None, ["verify.integrator=rk4", "mpc.dt=0.1", "mpc.samples=32"],
                       system="test_safety_filter:WallRacer")
     out = tmp_path / "filter" / "filter.json"
@@ -334,6 +335,7 @@ def test_the_stage_writes_a_strict_json_report_and_a_plot(tmp_path):
                 "torch_version", "torch_threads", "filters"):
         assert key in on_disk, key
     assert on_disk["delta"] == 0.25 and on_disk["episodes"] == 4 and on_disk["system"] == "wall_racer"
+    assert (on_disk["level"], on_disk["level_source"], on_disk["start_set"]) == (0.1, "config", "verified")
     assert list(on_disk["filters"]) == list(stage.FILTERS)
     for name, r in on_disk["filters"].items():
         for key in ("collision_rate", "mean_distance_m", "intervention_rate", "latency_ms_median", "latency_ms_p99",
@@ -355,12 +357,71 @@ def test_the_stage_refuses_in_one_line(tmp_path):
         stage.run_filter(cfg, tmp_path / "missing.pt", tmp_path / "f.json")
     cfg = load_config(None, None, [], system="test_safety_filter:WallRacer")
     write_json(tmp_path / "verify.json", {"verified_set": "empty", "delta": None, "method": "scenario"})
-    said = []
-    assert stage._delta(tmp_path / "verify.json", stage.build_system(cfg), said.append) == (
-        0.0, "learned (the verified set is empty)")  # no verified set: the episodes start in the learned one, said
-    assert "start in the learned set" in said[0]
     with pytest.raises(ReachError, match="missing.pt: no such checkpoint"):
         stage.run_filter(cfg, tmp_path / "missing.pt", tmp_path / "f.json", verify_json=tmp_path / "verify.json")
     with pytest.raises(ReachError, match="filters"):
         stage.run_filter(cfg, tmp_path / "missing.pt", tmp_path / "f.json", filters=("cbf",))
     assert not (tmp_path / "f.json").exists()
+
+
+# ---- the level the filters keep, and where the episodes start (numbers you can trust, item 3) --------------
+FAILED = {"verified_set": "level", "delta": 0.25, "method": "scenario", "system": "wall_racer", "epsilon": 1e-3,
+          "guarantee_holds": False, "converged": True,
+          "recheck": {"samples": 1000, "violations": 3, "epsilon_bound": 8.3e-3}}
+
+
+def test_the_level_is_the_verified_delta_plus_the_margin():
+    from reachcli.certificate import certificate
+
+    held = certificate({**FAILED, "guarantee_holds": True, "recheck": None})
+    assert stage.filter_level(held, None, 0.05) == (pytest.approx(0.3), "verified")
+    assert stage.filter_level(held, 0.0, 0.05) == (0.0, "config")  # a number keeps its old meaning
+    assert stage.filter_level(certificate(FAILED), None, 0.05) == (0.05, "learned")  # a failed guarantee
+    assert stage.filter_level(None, None, 0.0) == (0.0, "learned")
+
+
+@pytest.mark.parametrize("report", ["failed", "empty", "tiny"])
+def test_the_stage_starts_in_the_learned_set_without_a_usable_verified_one(tmp_path, report):
+    """A failed guarantee, an empty set and a set too small for the episodes: the filter starts its episodes in
+    the learned set, says why in filter.json, keeps V above the learned level, and exits normally."""
+    from reachcli.artifacts import write_json
+    from reachcli.config import load_config
+
+    ck = write_exact_checkpoint(tmp_path / "v.h5")
+    planted = {"failed": FAILED,
+               "empty": {"verified_set": "empty", "delta": None, "method": "scenario", "guarantee_holds": False},
+               "tiny": {**FAILED, "delta": 50.0, "guarantee_holds": True, "recheck": None}}[report]
+    write_json(tmp_path / "verify.json", planted)
+    cfg = load_config(None, None, ["filter.dt=0.05", "filter.margin=0.02"], system="test_safety_filter:WallRacer")
+    said = []
+    r = stage.run_filter(cfg, ck, tmp_path / "f.json", episodes=4, filters=("none", "switch"), horizon_s=1.0,
+                         log=said.append, verify_json=tmp_path / "verify.json", margin=0.02, latency_samples=2)
+    assert r["start_set"] == "learned" and r["dt"] == 0.05  # the default step is filter.dt
+    # a verified level stays the level kept, even where its set is too small to start in
+    assert (r["level"], r["level_source"]) == ((pytest.approx(50.02), "verified") if report == "tiny" else
+                                               (pytest.approx(0.02), "learned"))
+    want = {"failed": "re-check found 3 violations", "empty": "empty", "tiny": "only 0 of 4 start states"}[report]
+    assert want in r["start_set_reason"] and any("start in the learned set" in m for m in said)
+    assert r["delta"] == (50.0 if report == "tiny" else None)
+    x0 = torch.tensor([p for p in json.loads((tmp_path / "f.json").read_text())["filters"]["none"]["distances"]])
+    assert x0.numel() == 4
+
+
+def test_blend_falls_back_to_the_safe_control_where_the_gradient_is_flat():
+    """Where grad V = 0 no control moves grad V . f: below the level blend takes the safe control (as switch),
+    above it keeps the nominal; an intervention is counted only where the control changed."""
+    s = DoubleIntegrator()
+
+    class Flat(ExactDI):
+        def gradient(self, t, x):
+            return torch.zeros_like(x)
+
+        def safe_control(self, t, x):
+            return torch.ones((x.shape[0], 1), dtype=x.dtype)
+
+    f = SafetyFilter(Flat(s), s, 1.0, "blend", threshold=0.5)
+    x = torch.tensor([[0.1, 0.0], [1.5, 0.0], [0.2, 0.5]], dtype=torch.float64)  # V = 0.1, 1.5, 0.2
+    u_nom = torch.tensor([[-1.0], [-1.0], [1.0]], dtype=torch.float64)
+    u = f.control(torch.zeros(3, dtype=torch.float64), x, u_nom)
+    assert u[:, 0].tolist() == [1.0, -1.0, 1.0]
+    assert f.last_intervened.tolist() == [True, False, False]  # the third: the safe control is the nominal

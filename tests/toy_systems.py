@@ -114,9 +114,10 @@ class Blowup(ControlAffineSystem):
 
 # ---- known answers for the drone2d and a re-integration of stored controls (test helpers) ---------------
 def drone2d_exact(z, vz, k, tau=1.2, g: float = 9.8) -> torch.Tensor:
-    """The exact drone2d value V = max_u min_{s <= tau} l(x(s)), tau = T - t, where a closed form holds; NaN elsewhere.
+    """The exact drone2d value V = max_u min_{s <= tau} l(x(s)), tau = T - t, everywhere in closed form (up to a
+    bisection for one switch time).
 
-    l = min(z, 3 - z), so V is min(lowest z, 3 - highest z) along the best path, and the best path is known when:
+    l = min(z, 3 - z), so V is min(lowest z, 3 - highest z) along the best path, and the best path is known:
 
     * K = 0 (free fall, the control has no effect): the concave ballistic path z + vz s - g s^2 / 2; its lowest
       point is an end of [0, tau], its highest the apex (clipped to [0, tau]).
@@ -126,8 +127,10 @@ def drone2d_exact(z, vz, k, tau=1.2, g: float = 9.8) -> torch.Tensor:
     * vz > 0 and K >= g: full thrust down (deceleration K + g) is pointwise the lowest path, so no control has
       a lower apex z + vz^2 / (2 (K + g)) (reached at vz / (K + g), clipped to tau); after it the drone hovers
       (K >= g), so the lowest point stays z. V = min(z, 3 - apex). No condition on where the apex is.
-
-    The remaining case (vz > 0, 0 < K < g: braking for the ceiling speeds up the fall) has no simple form.
+    * vz > 0 and 0 < K < g: every path is concave (the acceleration K u - g < 0), so its lowest point is z or
+      z(tau). Braking for the ceiling lowers z(tau): the best path thrusts down until a switch time sigma, then
+      up (:func:`drone2d_switch`); a later switch lowers the path pointwise, so 3 - apex rises and z(tau) falls
+      with sigma, and the best sigma is where they cross (or an end of [0, tau]).
     """
     z, vz, k, tau = torch.broadcast_tensors(*(torch.as_tensor(a, dtype=torch.float64) for a in (z, vz, k, tau)))
 
@@ -141,8 +144,41 @@ def drone2d_exact(z, vz, k, tau=1.2, g: float = 9.8) -> torch.Tensor:
     s_apex = torch.minimum(vz.clamp_min(0) / g, tau)
     zmin = torch.where(free, torch.minimum(z, path(-g, tau)), torch.where(vz <= 0, path(up, s_low), z))
     zmax = torch.where(free, path(-g, s_apex), torch.where(vz <= 0, z, path(-(k + g), s_top)))
-    known = free | (vz <= 0) | (k >= g)
-    return torch.where(known, torch.minimum(zmin, 3.0 - zmax), torch.nan)
+    simple = torch.minimum(zmin, 3.0 - zmax)
+    sigma = drone2d_switch(z, vz, k, tau, g)
+    low, top = _down_then_up(z, vz, k, tau, sigma, g)
+    switched = torch.minimum(torch.minimum(z, low), 3.0 - top)
+    return torch.where(free | (vz <= 0) | (k >= g), simple, switched)
+
+
+def _down_then_up(z, vz, k, tau, sigma, g: float = 9.8) -> tuple[torch.Tensor, torch.Tensor]:
+    """z(tau) and the highest z of the path that thrusts down (K + g) on [0, sigma] and up (K - g) after it."""
+    a1, a2 = -(k + g), k - g
+    z1, v1, r = z + vz * sigma + 0.5 * a1 * sigma**2, vz + a1 * sigma, tau - sigma
+    z_end = z1 + v1 * r + 0.5 * a2 * r**2
+    t1 = vz.clamp_min(0) / (k + g)  # the apex of the first phase, when it comes before the switch
+    apex1 = z + vz * t1 + 0.5 * a1 * t1**2
+    rc = torch.minimum(v1.clamp_min(0) / (-a2).clamp_min(1e-12), r)  # else the second phase's, clipped to tau
+    apex2 = z1 + v1 * rc + 0.5 * a2 * rc**2
+    top = torch.where(t1 <= sigma, apex1, torch.maximum(apex2, z1))
+    return z_end, torch.maximum(top, z)
+
+
+def drone2d_switch(z, vz, k, tau, g: float = 9.8, iters: int = 80) -> torch.Tensor:
+    """The best switch time sigma in [0, tau] of down-then-up thrust for vz > 0, 0 < K < g, by bisection on
+    (3 - apex) - z(tau), which rises with sigma: where it crosses zero, or the end of [0, tau] nearer to it."""
+    z, vz, k, tau = torch.broadcast_tensors(*(torch.as_tensor(a, dtype=torch.float64) for a in (z, vz, k, tau)))
+
+    def gap(s):
+        low, top = _down_then_up(z, vz, k, tau, s, g)
+        return (3.0 - top) - low
+
+    lo, hi = torch.zeros_like(tau), tau.clone()
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        rising = gap(mid) < 0
+        lo, hi = torch.where(rising, mid, lo), torch.where(rising, hi, mid)
+    return torch.where(gap(torch.zeros_like(tau)) >= 0, 0.0, torch.where(gap(tau) <= 0, tau, 0.5 * (lo + hi)))
 
 
 def replay_controls(system, x0, controls, dt: float, method: str) -> tuple[torch.Tensor, torch.Tensor]:

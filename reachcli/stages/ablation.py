@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from reachcli.artifacts import write_json
+from reachcli.certificate import certificate, recovered
 from reachcli.checkpoint import load_checkpoint, metrics_path
 from reachcli.config import Config
 from reachcli.errors import ArgumentError
@@ -101,9 +102,11 @@ def ablation(make_config: Callable[[list[str]], Config], base: str | Path, varia
                       for s in ("pretrain", "curriculum", "finetune") if (d / output(s)).exists())
         first_slice = next(iter(report["slices"].values()), {})
         truth = report.get("ground_truth") or {}
-        rows.append({"variant": name, "recovered": report["recovered_volume"], "mse": truth.get("mse"),
-                     "fp": truth.get("fp_rate"), "slice": first_slice.get("recovered_volume"),
-                     "verified_set": report["verified_set"], "delta": report["delta"],
+        cert = certificate(report)  # a failed guarantee: no recovered volume, the reason instead
+        rows.append({"variant": name, "recovered": recovered(report), "mse": truth.get("mse"),
+                     "fp": recovered(report, truth, "fp_rate"), "slice": recovered(report, first_slice),
+                     "verified_set": cert.kind, "delta": cert.delta,
+                     "not_verified": cert.reason if cert.kind == "failed" else None,
                      "seconds": trained + float(report["seconds"]), "this_run_s": time.perf_counter() - t0})
     write_json(base / "ablation" / "table.json", rows)
     return rows
@@ -113,11 +116,14 @@ def format_table(rows: list[dict], slice_name: str = "slice", system: str = "dro
     """The variants' recovered volume, first slice, MSE, FP rate, delta and time."""
     lines = [f"{'training configuration':<24} {'recovered %':>11} {slice_name + ' %':>9} {'MSE':>8} {'FP %':>6} "
              f"{'delta':>8} {'time s':>7}"]
+    notes = []
     for r in rows:
         delta = r["verified_set"] if r["delta"] is None else f"{r['delta']:.4f}"
         sl = "-" if r["slice"] is None else f"{100 * r['slice']:.2f}"
         mse = "-" if r["mse"] is None else f"{r['mse']:.4f}"
         fp = "-" if r["fp"] is None else f"{100 * r['fp']:.3f}"
-        lines.append(f"{r['variant']:<24} {100 * r['recovered']:>11.2f} {sl:>9} {mse:>8} {fp:>6} {delta:>8} "
-                     f"{r['seconds']:>7.0f}")
-    return "\n".join(lines + ([PAPER[system]] if system in PAPER else []))
+        rec = "-" if r["recovered"] is None else f"{100 * r['recovered']:.2f}"
+        lines.append(f"{r['variant']:<24} {rec:>11} {sl:>9} {mse:>8} {fp:>6} {delta:>8} {r['seconds']:>7.0f}")
+        if r.get("not_verified"):
+            notes.append(f"  {r['variant']}: not verified: {r['not_verified']}")
+    return "\n".join(lines + notes + ([PAPER[system]] if system in PAPER else []))

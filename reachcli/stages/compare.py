@@ -21,6 +21,7 @@ import torch
 from reachcli import cbf, rng
 from reachcli import verify as ver
 from reachcli.artifacts import provenance, read_json, read_labels, write_json
+from reachcli.certificate import certificate, recovered
 from reachcli.checkpoint import load_checkpoint, partial_path
 from reachcli.config import Config
 from reachcli.errors import ArgumentError, ReachError
@@ -78,12 +79,14 @@ def _value_row(method: str, cfg: Config, model: Path, report: dict, seconds: flo
     rate, n = _failure_rate(system, vf, cfg, g, device)
     first = next(iter(report["slices"].values()), None)
     truth = report.get("ground_truth") or {}
+    cert = certificate(report)  # a failed guarantee has no recovered volume: the row says why instead
     return {"method": method, "learned_volume": report["learned_volume"],
-            "recovered_volume": report["recovered_volume"], "verified_set": report["verified_set"],
-            "delta": report["delta"], "mse": truth.get("mse"), "recovered_of_true": truth.get("recovered_of_true"),
+            "recovered_volume": recovered(report), "verified_set": cert.kind, "delta": cert.delta,
+            "not_verified": cert.reason if cert.kind == "failed" else None,
+            "mse": truth.get("mse"), "recovered_of_true": recovered(report, truth, "recovered_of_true"),
             "rollout_failure_rate": rate, "rollout_samples": n, "train_seconds": seconds,
             "slice_learned": first["learned_volume"] if first else None,
-            "slice_recovered": first["recovered_volume"] if first else None, "model": str(model),
+            "slice_recovered": recovered(report, first) if first else None, "model": str(model),
             "config_digest": cfg.digest()}
 
 
@@ -289,6 +292,8 @@ def _pct(v) -> str:
 
 def _recovered(r: dict) -> str:
     """The recovered volume, and with a ground truth its share of the true set (the paper's unit for pubsub)."""
+    if r.get("not_verified"):
+        return f"not verified ({r['not_verified']})"
     of_true = r.get("recovered_of_true")  # absent from tables written before it was a column
     return _pct(r["recovered_volume"]) + (f" ({_pct(of_true)} of the true set)" if of_true is not None else "")
 

@@ -9,6 +9,7 @@ from pathlib import Path
 from reachcli import distributed, files, rng, slices
 from reachcli import verify as ver
 from reachcli.artifacts import read_json, read_labels, runtime, write_json
+from reachcli.certificate import certificate
 from reachcli.checkpoint import metrics_path
 from reachcli.config import Config, check_feasible
 from reachcli.errors import ArgumentError, ReachError
@@ -130,7 +131,7 @@ def plot(config: Config, model_path: str | Path, folder: str | Path, xdim: str |
             jobs = [("_".join(f"{k}{v:g}" if not isinstance(v, str) else f"{k}-{v}" for k, v in fixed.items()), fixed)]
     vf = load_value_function(model_path, device=device)
     same_system(model_path, vf, system, "a value function")
-    delta = read_report(verify_json)["delta"] if verify_json is not None else None
+    delta = certificate(read_report(verify_json)).delta if verify_json is not None else None  # None unless verified
     truth = load_value_function(ground_truth_path) if ground_truth_path is not None else None
     lab = read_labels(labels_path, system) if labels_path is not None else None
     vc = config.verify

@@ -19,6 +19,7 @@ import torch
 
 from reachcli import files, progress, rng
 from reachcli.artifacts import runtime, write_json
+from reachcli.certificate import Certificate, certificate
 from reachcli.config import Config, MPCConfig
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.load import load_value_function
@@ -141,9 +142,9 @@ def latency(filt, nominal: Callable, states: torch.Tensor, warmup: int = 3) -> l
 
 
 def start_states(system: System, vf, n: int, delta: float, generator: torch.Generator, device,
-                 max_draws: int = 2_000_000) -> torch.Tensor:
-    """n states with V(x, 0) > delta and l(x) > 0, by rejection from the system's ``filter_start_states(n,
-    generator, device)`` where it has one, else uniform in the box of interest."""
+                 max_draws: int = 2_000_000) -> tuple[torch.Tensor, int, int]:
+    """``(states, kept, drawn)``: up to n states with V(x, 0) > delta and l(x) > 0, by rejection from the system's
+    ``filter_start_states(n, generator, device)`` where it has one, else uniform in the box of interest."""
     batch = max(1024, 4 * n)
     found, drawn, kept = [], 0, 0
     while kept < n and drawn < max_draws:
@@ -153,27 +154,56 @@ def start_states(system: System, vf, n: int, delta: float, generator: torch.Gene
         ok = (v > delta) & (system.boundary(cand) > 0) & torch.isfinite(cand).all(-1)
         found.append(cand[ok])
         kept += int(ok.sum())
-    if kept < n:
-        raise ReachError(f"only {kept} of {n} start states with V(x, 0) > {delta:g} and l > 0 in {drawn:,} draws: "
-                         "the verified set is (nearly) empty, or lower --episodes")
-    return torch.cat(found)[:n]
+    return torch.cat(found)[:n], min(kept, n), drawn
 
 
-def _delta(verify_json, system: System, log=print) -> tuple[float, str]:
-    """The level the episodes start above: the verified set's, or the learned set's (V > 0) without a report or
-    when verification found no set (then ``start_set`` in the report says so)."""
+def read_certificate(verify_json, system: System) -> Certificate | None:
+    """The certificate of the verify report the filter uses (None without one)."""
     if verify_json is None:
-        return 0.0, "learned"
+        return None
     r = read_report(verify_json)
     if r.get("system") not in (None, system.name):
         raise ReachError(f"{verify_json}: a verify report of {r.get('system')!r}, not of {system.name!r}")
-    kind = r["verified_set"]
-    if kind == "empty":
-        log(f"filter: {verify_json} verified no set: the episodes start in the learned set (V > 0) instead")
-        return 0.0, "learned (the verified set is empty)"
-    if kind == "whole_box":
-        return -math.inf, kind
-    return float(r["delta"]), kind
+    return certificate(r)
+
+
+def filter_level(cert: Certificate | None, threshold: float | None, margin: float) -> tuple[float, str]:
+    """``(level, source)``: the level the filters keep V above. A number in ``filter.threshold`` is taken as it is
+    (``config``); else the verified delta + margin (``verified``), or, without a verified level (no report, an
+    empty or failed set, the whole box), the learned set's 0 + margin (``learned``)."""
+    if threshold is not None:
+        return float(threshold), "config"
+    if cert is not None and cert.kind == "level":
+        return float(cert.delta) + margin, "verified"
+    return float(margin), "learned"
+
+
+def choose_start_states(system: System, vf, n: int, cert: Certificate | None, generator: torch.Generator, device,
+                        log=print) -> tuple[torch.Tensor, str, str | None, float]:
+    """``(states, start_set, reason, level)``: n episode starts in the verified set where it holds n of them, else
+    in the learned set (V > 0), else anywhere in the box with l > 0; ``reason`` says why a fallback was taken. The
+    filter never refuses for want of start states."""
+    if cert is not None and cert.verified:
+        delta = float(cert.delta) if cert.kind == "level" else -math.inf
+        x, kept, drawn = start_states(system, vf, n, delta, generator, device)
+        if kept == n:
+            return x, "verified", None, delta
+        reason = f"only {kept} of {n} start states in the verified set (V(x, 0) > {delta:g}) in {drawn:,} draws"
+    elif cert is None:
+        reason = "no verify report"
+    else:
+        reason = cert.reason
+    x, kept, drawn = start_states(system, vf, n, 0.0, generator, device)
+    if kept == n:
+        log(f"filter: {reason}: the episodes start in the learned set (V > 0) instead")
+        return x, "learned", reason, 0.0
+    reason += f"; only {kept} of {n} in the learned set (V(x, 0) > 0) in {drawn:,} draws"
+    log(f"filter: {reason}: the episodes start anywhere in the box with l > 0")
+    x, kept, drawn = start_states(system, vf, n, -math.inf, generator, device)
+    if kept < n:
+        raise ReachError(f"system {system.name}: only {kept} of {n} filter start states with l > 0 in {drawn:,} "
+                         "draws (filter_start_states)")
+    return x, "box", reason, -math.inf
 
 
 def _summary(ep: Episodes, lat: list[float]) -> dict:
@@ -198,19 +228,20 @@ def _summary(ep: Episodes, lat: list[float]) -> dict:
 
 def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes: int = 30,
                filters: Sequence[str] = FILTERS, horizon_s: float = 25.0, dt: float | None = None, log=print, *,
-               verify_json: str | Path | None = None, gamma: float = 1.0, threshold: float = 0.0,
-               mpc_iterations: int = MPC_ITERATIONS, latency_samples: int = 100) -> dict:
-    """Race the system's nominal controller through each filter from start states in the verified set;
-    write the report ``out`` (JSON) and the trajectories ``out.with_suffix('.png')``."""
+               verify_json: str | Path | None = None, gamma: float = 1.0, threshold: float | None = None,
+               margin: float = 0.0, mpc_iterations: int = MPC_ITERATIONS, latency_samples: int = 100) -> dict:
+    """Race the system's nominal controller through each filter from start states in the verified set (see
+    :func:`choose_start_states`), the filters keeping V above :func:`filter_level`; write the report ``out`` (JSON)
+    and the trajectories ``out.with_suffix('.png')``. ``dt`` defaults to ``filter.dt``."""
     system, device = build_system(config), resolve_device(config.device)
     filters = list(dict.fromkeys(filters.split(",") if isinstance(filters, str) else filters))
     bad = [f for f in filters if f not in FILTERS]
     if not filters or bad:
         raise ArgumentError("filters", f"{bad or filters}: choose from {list(FILTERS)}")
-    dt = float(config.verify.dt if dt is None else dt)
+    dt = float(config.filter.dt if dt is None else dt)
     for arg, value, ok in (("episodes", episodes, episodes >= 1), ("horizon_s", horizon_s, horizon_s > 0),
                            ("dt", dt, 0 < dt <= horizon_s), ("gamma", gamma, gamma >= 0),
-                           ("threshold", threshold, math.isfinite(threshold)),
+                           ("threshold", 0.0 if threshold is None else threshold, True), ("margin", margin, True),
                            ("mpc_iterations", mpc_iterations, mpc_iterations >= 1),
                            ("latency_samples", latency_samples, latency_samples >= 0)):
         if not (ok and math.isfinite(value)):
@@ -221,7 +252,8 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
     if nominal is None:
         raise ReachError(f"system {system.name}: this system has no nominal controller for the filter "
                          "(System.nominal_controller)")
-    delta, verified_set = _delta(verify_json, system, log)
+    cert = read_certificate(verify_json, system)
+    level, level_source = filter_level(cert, threshold, margin)
     out = files.prepare(out)
     png = files.prepare(out.with_suffix(".png"))
     vf = load_value_function(checkpoint, device=device)
@@ -230,10 +262,11 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
     g = rng.generator(device, rng.stream_seed(config.seed, 4000))
     start = time.perf_counter()
     with torch.no_grad():
-        x0 = start_states(system, vf, episodes, delta, g, device)
+        x0, start_set, start_reason, start_level = choose_start_states(system, vf, episodes, cert, g, device, log)
         steps = max(1, int(round(horizon_s / dt)))
         log(f"filter: {episodes} episodes of {steps} steps (dt = {dt:g} s) x {len(filters)} filters "
-            f"{filters}, from V(x, 0) > {delta:g}")
+            f"{filters}, from the {start_set} set (V(x, 0) > {start_level:g}), keeping V above {level:g} "
+            f"({level_source})")
         with progress.bar("filter", len(filters) * steps) as bar:
             done = {"n": 0}
 
@@ -242,7 +275,7 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
                 if k == steps:
                     done["n"] += steps
 
-            results = evaluate_filters(system, vf, nominal, x0, filters, dt, steps, gamma=gamma, threshold=threshold,
+            results = evaluate_filters(system, vf, nominal, x0, filters, dt, steps, gamma=gamma, threshold=level,
                                        method=method, mpc_cfg=config.mpc, generator=g, mpc_iterations=mpc_iterations,
                                        keep_every=max(1, steps // MAX_POINTS), on_step=on_step)
         lat = {}
@@ -250,7 +283,7 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
             pool = ep.path.reshape(-1, ep.path.shape[-1])
             pool = pool[torch.isfinite(pool).all(-1) & (system.boundary(pool) > 0)]
             pick = torch.randperm(pool.shape[0], generator=g, device=pool.device)[:latency_samples]
-            filt = make_filter(name, system, vf, gamma, threshold, config.mpc, g, mpc_iterations)
+            filt = make_filter(name, system, vf, gamma, level, config.mpc, g, mpc_iterations)
             lat[name] = latency(filt, nominal, pool[pick])
     report = {
         "system": system.name,
@@ -262,8 +295,13 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
         "integrator": method,
         "gamma": gamma,
         "threshold": threshold,
-        "delta": delta,
-        "verified_set": verified_set,
+        "margin": margin,
+        "level": level,
+        "level_source": level_source,
+        "delta": cert.delta if cert is not None else None,
+        "verified_set": cert.kind if cert is not None else None,
+        "start_set": start_set,
+        "start_set_reason": start_reason,
         "verify_json": str(verify_json) if verify_json is not None else None,
         "seed": config.seed,
         "config_digest": config.digest(),
@@ -276,7 +314,7 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
         "seconds": time.perf_counter() - start,
     }
     write_json(out, report)
-    plot_episodes(system, results, png, delta)
+    plot_episodes(system, results, png, level)
     for name, r in report["filters"].items():
         log(f"  {name:>6}: collisions {r['collisions']}/{episodes}, distance {r['mean_distance_m']:.3g}, "
             f"intervention {100 * r['intervention_rate']:.1f}%, latency {r['latency_ms_median'] or 0:.3g} ms "
@@ -284,7 +322,7 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
     return report
 
 
-def plot_episodes(system: System, results: dict[str, Episodes], out: str | Path, delta: float = 0.0) -> Path:
+def plot_episodes(system: System, results: dict[str, Episodes], out: str | Path, level: float = 0.0) -> Path:
     """One panel per filter: trajectories on the first two states coloured by V(x, 0), start dots, collision
     crosses, over the system's ``background_2d()`` (an image and its extent (left, right, bottom, top), drawn
     with row 0 at the bottom) where it has one."""
@@ -331,8 +369,8 @@ def plot_episodes(system: System, results: dict[str, Episodes], out: str | Path,
         ax.autoscale_view()
         ax.legend(loc="upper right", fontsize=8)
     if lc is not None:
-        fig.colorbar(lc, ax=axes[0].tolist(), label="V(x, 0)" + (f"  (delta = {delta:.3g})" if math.isfinite(delta)
-                                                                  else ""))
+        kept = f"  (the filters keep V > {level:.3g})" if math.isfinite(level) else ""
+        fig.colorbar(lc, ax=axes[0].tolist(), label="V(x, 0)" + kept)
     fig.suptitle(f"{system.name}: safety filters")
     out = Path(out)
     try:
