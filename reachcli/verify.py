@@ -133,10 +133,12 @@ def violations(system: System, vf, x: torch.Tensor, cfg: VerifyConfig) -> torch.
     return torch.cat(out) if out else torch.zeros(0, dtype=torch.bool, device=x.device)
 
 
-def sample_in_set(system: System, vf, level: float, n: int, cfg: VerifyConfig, g, device, key: int = 0):
+def sample_in_set(system: System, vf, level: float, n: int, cfg: VerifyConfig, g, device, key: int = 0,
+                  accepted: list | None = None):
     """``(states, drawn)``: n states uniform in {V in_set level} by rejection, candidate batch i from its own
     stream (None when max_candidates draws do not yield n). Under torchrun the ranks draw batches side by side
-    and the first n accepted in batch order are kept: the states one process keeps."""
+    and the first n accepted in batch order are kept: the states one process keeps. ``accepted`` (a list) gets
+    how many of the ``drawn`` states were inside, before the cut to n: the set's share of the box is that / drawn."""
     streams = as_streams(g, device)
     k, r = distributed.world(), distributed.rank()
     max_b = -(-cfg.max_candidates // cfg.candidate_batch)
@@ -155,6 +157,8 @@ def sample_in_set(system: System, vf, level: float, n: int, cfg: VerifyConfig, g
             if count >= n:
                 break
     drawn = b * cfg.candidate_batch
+    if accepted is not None:
+        accepted.append(count)
     if count < n:
         return None, drawn
     return torch.cat(got)[:n], drawn
@@ -172,23 +176,35 @@ def violator_values(system: System, v: torch.Tensor) -> dict | None:
 
 
 # ---- the conformal curve ---------------------------------------------------------------------------
-def conformal_curve(system: System, v: torch.Tensor, bad: torch.Tensor, levels: int, beta: float,
+def candidate_levels(system: System, vf, levels: int, cfg: VerifyConfig, g, device, key: int = 97) -> np.ndarray:
+    """The conformal curve's candidate levels (depths, larger is deeper), fixed before the judged samples are drawn:
+    0, then the quantiles k / levels (k = 1 .. levels - 1) of the depth of V inside the learned set over
+    ``candidate_batch`` uniform states of their own stream, so each candidate keeps a distinct share of the set.
+    A union bound over the candidates needs the family fixed in advance: levels read off the judged samples
+    (the deepest violator among them, as before) are not."""
+    x = uniform_states(system, cfg.candidate_batch, as_streams(g, device), key, cfg.candidate_batch, range(1))
+    deep = system.depth(vf.value(torch.zeros(x.shape[0], device=x.device), x).double()).cpu()
+    deep = deep[deep > 0]
+    if levels <= 1 or deep.numel() == 0:
+        return np.zeros(1)
+    q = torch.quantile(deep, torch.arange(1, levels, dtype=torch.float64) / levels)
+    return np.concatenate([[0.0], q.numpy()])
+
+
+def conformal_curve(system: System, v: torch.Tensor, bad: torch.Tensor, grid: np.ndarray, beta: float,
                     share: float | None = None) -> list[dict]:
     """eps(delta) from uniform samples of the box (or, with ``share``, of the learned set, which holds that
     share of the box): V at each sample and whether its rollout failed.
 
-    The candidates are the whole box (only from samples of the box), then ``levels`` levels from 0 to the
-    deepest violator inside the learned set. At each, eps bounds P(violation | x in S_delta) with confidence
-    1 - beta over all candidates at once: n counts the samples inside S_delta, k the violators among them, and
-    each candidate gets beta / (levels + 1) (a union bound, since the level is chosen from these samples).
-    Samples uniform in the learned set are uniform in each S_delta inside it, so its levels keep their bound.
+    The candidates are the whole box (only from samples of the box), then the depths ``grid`` (fixed before the
+    samples were drawn: :func:`candidate_levels`). At each, eps bounds P(violation | x in S_delta) with
+    confidence 1 - beta over all candidates at once: n counts the samples inside S_delta, k the violators among
+    them, and each candidate gets beta / (len(grid) + 1) (a union bound over the fixed family). Samples uniform
+    in the learned set are uniform in each S_delta inside it, so its levels keep their bound.
     """
     deep = system.depth(v.double()).cpu().numpy()
     bad = bad.cpu().numpy()
-    b = beta / (levels + 1)
-    worst = deep[bad & (deep >= 0)]
-    top = float(worst.max()) if worst.size else 0.0
-    grid = np.linspace(0.0, top, levels) if top > 0 else np.zeros(1)
+    b = beta / (len(grid) + 1)
     curve = []
     if share is None:
         curve.append({"set": "whole_box", "delta": None, "in_set": int(deep.size), "violations": int(bad.sum()),
@@ -227,9 +243,11 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
     n = scenario_count(cfg.epsilon, cfg.beta)
     level = 0.0 if cfg.start == "learned" else -system.sign * math.inf
     rounds, curve, empty = [], None, False
+    grid = candidate_levels(system, vf, cfg.conformal_levels, cfg, g, device)  # before any judged sample
     for r in range(cfg.rounds):
         t0 = time.perf_counter()
-        x, drawn = sample_in_set(system, vf, level, n, cfg, g, device, key=100 + r)
+        inside: list[int] = []
+        x, drawn = sample_in_set(system, vf, level, n, cfg, g, device, key=100 + r, accepted=inside)
         whole = _unbounded(system, level)
         where = "the whole box" if whole else f"delta {level:.4g}"
         if x is None:
@@ -244,8 +262,8 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
         nv = int(bad.sum())
         sec = time.perf_counter() - t0
         if r == 0:
-            share = None if whole else n / max(drawn, 1)  # S_0's share of the box, from the draws it took
-            curve = conformal_curve(system, v, bad, cfg.conformal_levels, cfg.beta, share)
+            share = None if whole else inside[0] / max(drawn, 1)  # S_0's share of the box: all accepted / drawn
+            curve = conformal_curve(system, v, bad, grid, cfg.beta, share)
         w = violator_values(system, v[bad])
         rounds.append({"round": r + 1, "delta": None if whole else level, "samples": n, "drawn": drawn,
                        "violations": nv, "seconds": sec, "rollouts_per_s": n / sec, "violator_values": w})
@@ -290,11 +308,12 @@ def conformal(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device,
     """eps(delta) from one batch of uniform rollouts; the largest candidate set whose eps <= cfg.epsilon."""
     n = cfg.conformal_samples
     t0 = time.perf_counter()
+    grid = candidate_levels(system, vf, cfg.conformal_levels, cfg, g, device)  # before the judged samples
     x = uniform_states(system, n, as_streams(g, device), 98, cfg.candidate_batch, range(-(-n // cfg.candidate_batch)))
     v = vf.value(torch.zeros(n, device=device), x)
     bad = violations(system, vf, x, cfg)
     sec = time.perf_counter() - t0
-    curve = conformal_curve(system, v, bad, cfg.conformal_levels, cfg.beta)
+    curve = conformal_curve(system, v, bad, grid, cfg.beta)
     verified = choose(curve, cfg.epsilon)
     if verified.kind == "empty":
         log(f"conformal: no level of the curve reaches eps <= {cfg.epsilon:g}; the verified set is empty")

@@ -205,7 +205,7 @@ def test_conformal_eps_is_conditional_on_the_verified_set():
     inside = torch.nonzero(v > 0).squeeze(1)
     bad = v < -1.0  # deep in the learned unsafe set the rollouts fail (so the whole box is no candidate)
     bad[inside[torch.randperm(len(inside), generator=g)[:600]]] = True
-    curve = ver.conformal_curve(Drone2D(), v, bad, levels=20, beta=1e-16)
+    curve = ver.conformal_curve(Drone2D(), v, bad, np.linspace(0.0, 1.0, 20), beta=1e-16)
     at0 = next(c for c in curve if c["set"] == "level" and c["delta"] == 0.0)
     assert at0["in_set"] == pytest.approx(250_000, rel=0.01) and at0["violations"] == 600
     assert at0["epsilon"] > 3.3e-3 > 1e-3  # conditional, with beta split over the 21 candidates
@@ -329,3 +329,36 @@ def test_plot_rollouts_use_the_verify_step_and_integrator(tmp_path, monkeypatch)
     monkeypatch.setattr(plots, "policy_rollout", spy)
     stages.plot(cfg, tmp_path / "pretrain.pt", tmp_path / "plots", "z", "vz", {"K": 12.0}, rollouts=4)
     assert seen == [(0.024, "euler")]
+
+
+def test_the_curves_candidates_are_fixed_before_the_judged_samples(truth):
+    """The candidate levels come from V alone on a stream of their own (no rollout, none of the judged samples):
+    0 and the quantiles k / L of the learned set's depth, so candidate k keeps about 1 - k / L of the set."""
+    s, cfg = Drone2D(), small(conformal_levels=10, candidate_batch=20000)
+    vf = Shifted(truth, 0.3)
+    grid = ver.candidate_levels(s, vf, 10, cfg, torch.Generator().manual_seed(1), "cpu")
+    assert len(grid) == 10 and grid[0] == 0.0 and bool((np.diff(grid) > 0).all())
+    x = s.sample_states(40000, torch.Generator().manual_seed(7), verify=True)
+    deep = vf.value(torch.zeros(len(x)), x).double().numpy()
+    learned = deep[deep > 0]
+    kept = [(learned > lev).mean() for lev in grid]
+    np.testing.assert_allclose(kept, 1 - np.arange(10) / 10, atol=0.02)
+    res = ver.conformal(s, vf, cfg, torch.Generator().manual_seed(1), "cpu", log=lambda m: None)
+    assert [c["delta"] for c in res["curve"][1:]] == pytest.approx(grid.tolist())  # the same family
+
+
+def test_a_learned_start_scales_the_curve_by_every_accepted_state():
+    """verify.start learned: the curve's volumes are scaled by the learned set's share of the box, counted over
+    every accepted candidate (it was the n kept, cut to the batch: a set of half the box read 0.378)."""
+    from toy_systems import DoubleIntegrator
+
+    class Half(Boundary):  # V = x1 - 0.5: exactly half of the box [-1, 2] in x1
+        def value(self, t, x):
+            return torch.as_tensor(x)[..., 0] - 0.5
+
+    s = DoubleIntegrator()
+    cfg = small(start="learned", epsilon=0.2, beta=0.1, candidate_batch=4000)  # n = 43 scenarios, one big batch
+    res = ver.scenario(s, Half(s), cfg, torch.Generator().manual_seed(0), "cpu", log=lambda m: None)
+    at0 = res["curve"][0]
+    assert at0["delta"] == 0.0 and at0["in_set"] == ver.scenario_count(0.2, 0.1) < 4000 // 2
+    assert at0["volume"] == pytest.approx(0.5, abs=0.03)
