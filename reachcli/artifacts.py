@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import functools
 import json
 import math
+import subprocess
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,11 +58,23 @@ def read_json(path: str | Path) -> dict:
 
 
 def runtime() -> dict:
-    """The torch build and its CPU thread count: float sums (hence artifacts) repeat bit for bit only when
-    both are the same, so a rerun that differs can be told apart from a bug."""
+    """The torch build and its CPU thread count (float sums, hence artifacts, repeat bit for bit only when both
+    are the same, so a rerun that differs can be told apart from a bug), the code's commit and the date."""
     import torch
 
-    return {"torch_version": str(torch.__version__), "torch_threads": torch.get_num_threads()}
+    return {"torch_version": str(torch.__version__), "torch_threads": torch.get_num_threads(),
+            "commit": code_commit(), "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+
+
+@functools.cache
+def code_commit() -> str | None:
+    """The commit of the code that runs (``<hash>-dirty`` with uncommitted edits), None outside a git checkout."""
+    try:
+        out = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], cwd=Path(__file__).parent,
+                             capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
 
 
 def provenance(config, stage: str, parents: list[str | Path] | None = None, **extra) -> dict:
@@ -74,7 +88,6 @@ def provenance(config, stage: str, parents: list[str | Path] | None = None, **ex
         "parents": [str(p) for p in (parents or [])],
         "package_version": __version__,
         **runtime(),
-        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         **extra,
     }
 

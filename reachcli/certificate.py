@@ -75,3 +75,17 @@ def recovered(report: dict, section: dict | None = None, key: str = "recovered_v
     if certificate(report).kind == "failed":
         return None
     return (report if section is None else section).get(key)
+
+
+def table_fields(report: dict) -> dict:
+    """What a table row (compare, ablation) reads of a verify report: the set, its recovered volumes and FP rate
+    where it is verified, and ``not_verified`` (the reason) where its guarantee failed."""
+    cert = certificate(report)
+    truth = report.get("ground_truth") or {}
+    first = next(iter((report.get("slices") or {}).values()), None)
+    return {"verified_set": cert.kind, "delta": cert.delta,
+            "not_verified": cert.reason if cert.kind == "failed" else None,
+            "recovered_volume": recovered(report), "recovered_of_true": recovered(report, truth, "recovered_of_true"),
+            "fp_rate": recovered(report, truth, "fp_rate"),
+            "slice_recovered": recovered(report, first) if first else None,
+            "commit": report.get("commit"), "created": report.get("created")}

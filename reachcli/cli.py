@@ -16,7 +16,6 @@ from typing import Annotated
 
 import typer
 
-from reachcli.certificate import certificate
 from reachcli.config import Config, default_config_path, load_config, profiles_of
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.pipeline import case_folder, output, write_stamps
@@ -243,7 +242,7 @@ def verify_cmd(
 ) -> None:
     """Scenario / conformal correction delta, verified safe set, recovered volume (and metrics vs a truth)."""
     from reachcli import stages
-    from reachcli.report import format_report
+    from reachcli.report import format_report, verify_line
 
     case = Case(system, config, profile, set_, seed, device,
                 {"verify.epsilon": epsilon, "verify.beta": beta, "verify.method": method})
@@ -256,9 +255,7 @@ def verify_cmd(
     if r["verified_set"] == "empty" and case.profile == "smoke" and _main_rank():
         typer.echo("  (an empty verified set is expected at smoke size: the smoke profile trains for seconds to test "
                    "that the chain runs; --profile cpu trains a real one)")
-    cert = certificate(r)
-    _done(path, f"verified set: {cert.text()}" + (f", recovered volume {100 * r['recovered_volume']:.2f}%"
-                                                   if cert.kind != "failed" else ""))
+    _done(path, verify_line(r))
 
 
 @app.command("filter")
@@ -335,6 +332,17 @@ def summary_cmd(folder: Annotated[Path, typer.Argument(help="A case's artifact f
     from reachcli import stages
 
     typer.echo(stages.summary(folder))
+
+
+@app.command("results")
+def results_cmd(
+    profile: Annotated[str | None, typer.Option("--profile", help="Only this profile's runs (default: all).")] = None,
+    root: Annotated[Path, typer.Option("--root", help="The artifacts folder.")] = Path("artifacts"),
+) -> None:
+    """Every case's pipeline run (its verify.json) as one markdown table, with date, commit and threads."""
+    from reachcli.report import results
+
+    typer.echo(results(root, profile))
 
 
 @app.command("ablation")

@@ -228,6 +228,14 @@ class FilterConfig:
     latency_samples: PosInt = 100  # single states timed per filter (median and 99th percentile)
 
 
+def digest_of(data: dict, sections: tuple[str, ...] | None = None) -> str:
+    """:meth:`Config.digest` of a config as plain data (an artifact's stored ``config``); a missing section hashes
+    as null, so a config written before the section existed differs."""
+    if sections is not None:
+        data = {k: data.get(k) for k in sections}
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
 @dataclass
 class CompareConfig:
     """The paper's comparison (Table II): what the baselines need beyond the case's own settings."""
@@ -264,11 +272,7 @@ class Config:
 
     def digest(self, sections: tuple[str, ...] | None = None) -> str:
         """A short hash of the resolved configuration (or of some of its sections), recorded as provenance."""
-        data = self.to_dict()
-        if sections is not None:
-            data = {k: data[k] for k in sections}
-        blob = json.dumps(data, sort_keys=True).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
+        return digest_of(self.to_dict(), sections)
 
     def check(self, prefix: str) -> None:
         dev = self.device

@@ -199,6 +199,7 @@ def compiled(fn: Callable) -> Callable:
                 console.print(f"[yellow]torch.compile failed ({type(e).__name__}); running eager[/]")
         return fn(*args)
 
+    run.compiled = lambda: state["ok"]  # whether the steps so far ran compiled (the solver's stats say so)
     return run
 
 
@@ -259,6 +260,7 @@ def solve(
             raise ReachError(f"ground-truth: the solution became non-finite by time-to-go {s:.4f}")
         out.append(v.cpu().numpy().copy())
     stats = {"steps": steps, "max_dt": dt_max, "seconds": time.perf_counter() - start,
-             "grid_shape": list(grid.shape)}
+             "grid_shape": list(grid.shape),
+             "compiled": bool(cfg.compile and getattr(step_fn, "compiled", lambda: False)())}
     times = big_t - save_s  # paper clock: T, ..., 0
     return times, np.stack(out), stats

@@ -12,7 +12,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from reachcli.config import Config
+from reachcli.config import Config, digest_of
 from reachcli.files import write_bytes
 
 SYSTEM = ("system", "system_params")
@@ -58,6 +58,38 @@ def output(stage: str) -> str:
 def stage_digest(config: Config, stage: str) -> str:
     """The hash of the config sections a stage reads: its artifact is stale when this changes."""
     return config.digest(BY_NAME[stage].sections)
+
+
+def made_with(path: str | Path, config: Config, stage: str) -> bool:
+    """Whether the artifact ``path`` (a checkpoint, label set, grid or report) was made with the values the
+    config gives the sections ``stage`` reads: its stored config's digest of them equals this config's."""
+    path = Path(path)
+    if not path.exists():
+        return False
+    if path.suffix == ".pt":
+        from reachcli.checkpoint import load_checkpoint
+
+        stored = load_checkpoint(path).get("config")
+    elif path.suffix == ".h5":
+        from reachcli.artifacts import read_attrs
+
+        stored = read_attrs(path).get("config")
+    else:
+        from reachcli.artifacts import read_json
+
+        stored = read_json(path).get("config")
+    return isinstance(stored, dict) and digest_of(stored, BY_NAME[stage].sections) == stage_digest(config, stage)
+
+
+def reusable(path: str | Path, config: Config, stage: str, log=print) -> bool:
+    """An existing ``path`` may stand for ``stage``'s output under ``config`` only when :func:`made_with` says so;
+    a file made with other settings is logged and remade (a table's row then names the config that trained it)."""
+    if not Path(path).exists():
+        return False
+    if made_with(path, config, stage):
+        return True
+    log(f"{path}: made with other values of the {stage} stage's config sections than this run's: remaking it")
+    return False
 
 
 def case_folder(case: str, profile: str | None, seed: int | None = None, root: str | Path = "artifacts") -> Path:

@@ -32,6 +32,13 @@ def curve_at(r: dict, eps: float) -> dict | None:
     return None
 
 
+def verify_line(r: dict) -> str:
+    """The verify command's last line: the set, and its recovered volume only where it is verified."""
+    cert = certificate(r)
+    return f"verified set: {cert.text()}" + (f", recovered volume {100 * r['recovered_volume']:.2f}%"
+                                             if cert.kind != "failed" else "")
+
+
 def format_report(r: dict) -> str:
     """The printed table of a verify.json."""
     good = r.get("good_set", "safe")
@@ -83,14 +90,12 @@ def format_report(r: dict) -> str:
     return "\n".join(f"  {k:<{w}}  {v}" for k, v in rows)
 
 
-def summary(folder: str | Path) -> str:
-    """The table a pipeline ends with: time and a detail per stage, then the verify report's table."""
+def stage_times(folder: str | Path) -> list[tuple[str, float, str]]:
+    """``(stage, seconds, detail)`` of each stage output present in a case folder, in pipeline order."""
     from reachcli.checkpoint import load_checkpoint
 
     folder = Path(folder)
-    if not folder.is_dir():
-        raise ReachError(f"{folder}: no such folder")
-    rows, total = [], 0.0
+    rows = []
     for st in STAGES:
         path = folder / st.output
         if st.name in ("plot", "refine") or not path.exists():
@@ -113,8 +118,17 @@ def summary(folder: str | Path) -> str:
             r = read_json(path)
             sec = float(r.get("seconds", 0.0))
             extra = f"{r.get('method')}, verified set: {certificate(r).text()}"
-        total += sec
         rows.append((st.name, sec, extra))
+    return rows
+
+
+def summary(folder: str | Path) -> str:
+    """The table a pipeline ends with: time and a detail per stage, then the verify report's table."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ReachError(f"{folder}: no such folder")
+    rows = stage_times(folder)
+    total = sum(sec for _, sec, _ in rows)
     lines = [f"{'stage':<14} {'seconds':>9}  detail"]
     lines += [f"{what:<14} {sec:>9.1f}  {extra}" for what, sec, extra in rows]
     lines.append(f"{'total':<14} {total:>9.1f}  ({total / 60:.1f} min)")
@@ -139,3 +153,44 @@ def format_filter(report: dict) -> str:
                      f"{f['mean_distance_m']:.1f} m", f"{100 * f['intervention_rate']:.1f}%", lat))
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  " + "  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows)
+
+
+def results(root: str | Path = "artifacts", profile: str | None = None) -> str:
+    """Every case's pipeline run under ``root`` (``<case>/<profile>[-seed<N>]/verify.json``) as one markdown table:
+    verified set, recovered volume, the conformal curve's set at the report's eps, MSE, the pipeline's time, and
+    the date, commit and threads of its verify report. A failed guarantee shows no recovered volume."""
+    import re
+
+    from reachcli.stages.evaluate import read_report
+
+    root = Path(root)
+    found = []
+    for path in sorted(root.glob("*/*/verify.json")):
+        m = re.fullmatch(r"(.+?)(?:-seed(\d+))?", path.parent.name)
+        if profile is None or m.group(1) == profile:
+            found.append((path, m.group(1), m.group(2)))
+    if not found:
+        where = f"{root}/*/{profile or '*'}[-seed<N>]/verify.json"
+        raise ReachError(f"{where}: no verify report yet (run a case's pipeline first: make <case>)")
+    head = ["case", "profile", "seed", "verified set", "recovered volume", "conformal set at eps", "MSE",
+            "pipeline time", "date", "commit", "threads"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for path, prof, _ in found:
+        r = read_report(path)
+        cert = certificate(r)
+        gt = r.get("ground_truth") or {}
+        if cert.kind == "failed":
+            rec = "- (not verified)"
+        else:
+            rec = f"{100 * r['recovered_volume']:.2f}%"
+            if gt.get("recovered_of_true") is not None:
+                rec += f" ({100 * gt['recovered_of_true']:.2f}% of the true set)"
+        best = curve_at(r, r["epsilon"])
+        conf = "-" if best is None else (f"{100 * best['volume']:.2f}% (eps {best['epsilon']:.1e})")
+        secs = sum(sec for _, sec, _ in stage_times(path.parent))
+        mse = "-" if gt.get("mse") is None else f"{gt['mse']:.4f}"
+        cells = [path.parent.parent.name, prof, str(r.get("seed", "")), cert.text(), rec, conf, mse,
+                 f"{secs / 60:.1f} min", (r.get("created") or "-")[:10], r.get("commit") or "-",
+                 str(r.get("torch_threads", "-"))]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -15,11 +15,11 @@ from collections.abc import Callable
 from pathlib import Path
 
 from reachcli.artifacts import write_json
-from reachcli.certificate import certificate, recovered
+from reachcli.certificate import table_fields
 from reachcli.checkpoint import load_checkpoint, metrics_path
 from reachcli.config import Config
 from reachcli.errors import ArgumentError
-from reachcli.pipeline import output, stage_digest
+from reachcli.pipeline import output, reusable, stage_digest
 from reachcli.stages import data, evaluate, training
 
 VARIANTS = {
@@ -51,23 +51,31 @@ def _reuse(cfg: Config, full_cfg: Config, d: Path, full: Path) -> None:
 
 
 def _train_and_verify(cfg: Config, base: Path, d: Path, gt: Path | None, log) -> dict:
+    """The variant's training stages and its verify report, each reused only where it was made with this
+    variant's values of its stage's sections and nothing before it was remade (else remade, and logged)."""
     boot = base / output("bootstrap")
-    init = None
+    init, remade = None, False
     if cfg.pretrain.steps > 0:
         init = d / output("pretrain")
-        if not init.exists():
+        if not reusable(init, cfg, "pretrain", log):
             training.pretrain(cfg, boot, init)
+            remade = True
     cur = d / output("curriculum")
-    if not cur.exists():
+    if remade or not reusable(cur, cfg, "curriculum", log):
         training.curriculum(cfg, boot, init, cur)
+        remade = True
     model = cur
     if cfg.finetune.steps > 0:
         model = d / output("finetune")
-        if not model.exists():
+        if remade or not reusable(model, cfg, "finetune", log):
             training.finetune(cfg, cur, model)
+            remade = True
     vj = d / output("verify")
-    if vj.exists() and vj.stat().st_mtime > model.stat().st_mtime:  # a rerun verifies only what changed
-        return evaluate.read_report(vj)
+    if not remade and vj.exists() and vj.stat().st_mtime > model.stat().st_mtime:
+        old = evaluate.read_report(vj)  # a rerun verifies only what changed
+        same_truth = (old.get("ground_truth") or {}).get("file") == (str(gt) if gt is not None else None)
+        if old.get("config_digest") == cfg.digest() and same_truth:
+            return old
     return evaluate.verify(cfg, model, vj, None, gt, log=log)
 
 
@@ -100,16 +108,19 @@ def ablation(make_config: Callable[[list[str]], Config], base: str | Path, varia
         report = _train_and_verify(cfg, base, d, gt, log)
         trained = sum(float(load_checkpoint(d / output(s)).get("seconds", 0.0))
                       for s in ("pretrain", "curriculum", "finetune") if (d / output(s)).exists())
-        first_slice = next(iter(report["slices"].values()), {})
-        truth = report.get("ground_truth") or {}
-        cert = certificate(report)  # a failed guarantee: no recovered volume, the reason instead
-        rows.append({"variant": name, "recovered": recovered(report), "mse": truth.get("mse"),
-                     "fp": recovered(report, truth, "fp_rate"), "slice": recovered(report, first_slice),
-                     "verified_set": cert.kind, "delta": cert.delta,
-                     "not_verified": cert.reason if cert.kind == "failed" else None,
+        rows.append({"variant": name, **variant_fields(report),
                      "seconds": trained + float(report["seconds"]), "this_run_s": time.perf_counter() - t0})
     write_json(base / "ablation" / "table.json", rows)
     return rows
+
+
+def variant_fields(report: dict) -> dict:
+    """A variant's row as read from its verify report: a failed guarantee has no recovered volume, its reason
+    instead (:func:`reachcli.certificate.table_fields`)."""
+    f = table_fields(report)
+    return {"recovered": f["recovered_volume"], "mse": (report.get("ground_truth") or {}).get("mse"),
+            "fp": f["fp_rate"], "slice": f["slice_recovered"], "verified_set": f["verified_set"],
+            "delta": f["delta"], "not_verified": f["not_verified"], "commit": f["commit"], "created": f["created"]}
 
 
 def format_table(rows: list[dict], slice_name: str = "slice", system: str = "drone2d") -> str:

@@ -21,7 +21,7 @@ import torch
 from reachcli import cbf, rng
 from reachcli import verify as ver
 from reachcli.artifacts import provenance, read_json, read_labels, write_json
-from reachcli.certificate import certificate, recovered
+from reachcli.certificate import table_fields
 from reachcli.checkpoint import load_checkpoint, partial_path
 from reachcli.config import Config
 from reachcli.errors import ArgumentError, ReachError
@@ -29,7 +29,7 @@ from reachcli.files import atomic_buffer, exclusive_scope, write_bytes
 from reachcli.files import prepare as files_prepare
 from reachcli.load import load_value_function
 from reachcli.model import ModelConfig
-from reachcli.pipeline import output
+from reachcli.pipeline import output, reusable
 from reachcli.stages import data, evaluate, training
 from reachcli.stages.common import build_system, resolve_device
 
@@ -78,16 +78,13 @@ def _value_row(method: str, cfg: Config, model: Path, report: dict, seconds: flo
     vf = load_value_function(model, device=device)
     rate, n = _failure_rate(system, vf, cfg, g, device)
     first = next(iter(report["slices"].values()), None)
-    truth = report.get("ground_truth") or {}
-    cert = certificate(report)  # a failed guarantee has no recovered volume: the row says why instead
-    return {"method": method, "learned_volume": report["learned_volume"],
-            "recovered_volume": recovered(report), "verified_set": cert.kind, "delta": cert.delta,
-            "not_verified": cert.reason if cert.kind == "failed" else None,
-            "mse": truth.get("mse"), "recovered_of_true": recovered(report, truth, "recovered_of_true"),
+    fields = table_fields(report)  # a failed guarantee has no recovered volume: the row says why instead
+    fields.pop("fp_rate")
+    return {"method": method, "learned_volume": report["learned_volume"], **fields,
+            "mse": (report.get("ground_truth") or {}).get("mse"),
             "rollout_failure_rate": rate, "rollout_samples": n, "train_seconds": seconds,
-            "slice_learned": first["learned_volume"] if first else None,
-            "slice_recovered": recovered(report, first) if first else None, "model": str(model),
-            "config_digest": cfg.digest()}
+            "slice_learned": first["learned_volume"] if first else None, "model": str(model),
+            "config_digest": cfg.digest(), "trained_commit": load_checkpoint(model).get("commit")}
 
 
 def _barrier_omega(cfg: Config) -> float:
@@ -240,17 +237,18 @@ def compare(make_config: Callable[[list[str]], Config], base: str | Path, method
             rows.append(_cbf_row(cfg, base, d, device, g, log))
         else:
             mc = make_config(overrides(name, cfg))
+            # a file is reused only where it was made with this config's values of its stage's sections
             if name == "vanilla":
                 model = d / output("curriculum")
-                if not model.exists():
+                if not reusable(model, mc, "curriculum", log):
                     training.curriculum(mc, None, None, model)
             else:
-                labels = d / output("bootstrap")
-                if not labels.exists():
+                labels, model = d / output("bootstrap"), d / output("pretrain")
+                fresh = reusable(d / output("gen-mpc"), mc, "gen-mpc", log) and reusable(labels, mc, "bootstrap", log)
+                if not fresh:
                     data.gen_mpc(mc, d / output("gen-mpc"))
                     data.bootstrap(mc, d / output("gen-mpc"), labels)
-                model = d / output("pretrain")
-                if not model.exists():
+                if not fresh or not reusable(model, mc, "pretrain", log):
                     training.pretrain(mc, labels, model)
             report = _verified(mc, model, d / output("verify"), gt, log)
             rows.append(_value_row(name, mc, model, report, float(load_checkpoint(model).get("seconds", 0.0)),

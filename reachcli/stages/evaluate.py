@@ -66,6 +66,8 @@ def verify(config: Config, model_path: str | Path, out: str | Path, method: str 
         "mode": system.mode,
         "good_set": system.good_set,
         "config_digest": config.digest(),
+        "config": config.to_dict(),
+        "parents": [str(model_path), *([str(ground_truth_path)] if ground_truth_path is not None else [])],
         **runtime(),
     }
     report["slices"] = {name: {"fixed": fixed, **ver.volumes(system, vf, verified, vc.volume_samples, g, device,
