@@ -469,11 +469,18 @@ def merge_cmd(
 def export_cmd(
     checkpoint: Annotated[Path, typer.Argument(help="A trained checkpoint (finetune.pt).")],
     out: Annotated[Path, typer.Option("--out", help="The program (.pt2), loadable with torch alone.")],
+    verify_json: Annotated[Path | None, typer.Option(
+        "--verify", help="The verify report whose certificate the program carries (default: verify.json beside "
+                         "the checkpoint, where there is one).")] = None,
 ) -> None:
     """The learned value as a self-contained program: ``V, dVdx = program(t, x)`` (torch.export, CPU, float32)."""
     from reachcli.export import export_program
 
-    path = export_program(checkpoint, out)
+    if verify_json is None and (checkpoint.parent / "verify.json").exists():
+        verify_json = checkpoint.parent / "verify.json"
+    if verify_json is not None and not verify_json.is_file():
+        raise ArgumentError("verify", f"{verify_json}: no such verify report")
+    path = export_program(checkpoint, out, verify_json=verify_json)
     _done(path, f"program(t [B], x [B, n]) -> (V [B], grad V [B, n]), {path.stat().st_size / 1e6:.2f} MB; "
                 "load it with torch.export.load(path).module()")
 

@@ -4,7 +4,9 @@ The program is a ``torch.export`` archive (``.pt2``): ``V, dVdx = program(t, x)`
 float32 on the CPU, any ``B >= 1``, gives ``V [B]`` and ``dVdx [B, n]``: those of ``value_and_grads`` (the
 network's written-out input gradient plus grad l by autograd through the system's ``boundary``). Its extra
 file ``reach.json`` says what it holds: system and parameters, state names and box, horizon, mode, config
-digest, torch version.
+digest, torch version, and under ``certificate`` what verification certified (the verify report's
+``verified_set``, ``delta``, ``epsilon``, ``beta``, ``guarantee_holds`` and the verification box; ``delta`` is a
+number only for a verified level, null for a failed guarantee), so a deployed filter reads its level there.
 
 Why ``torch.export`` of a ``make_fx`` graph: ``make_fx`` with symbolic shapes records the aten operations of
 the forward and of the autograd backward of l, so the graph is plain tensor operations with the batch size
@@ -23,10 +25,12 @@ In a control loop, with torch alone (:func:`load_program` does the same)::
     extra = {"reach.json": ""}
     program = torch.export.load("drone2d.pt2", extra_files=extra).module()
     meta = json.loads(extra["reach.json"])  # meta["state_names"]: the order of x; meta["mode"], ["horizon"]
+    cert = meta["certificate"] or {}  # None when exported without a verify report
+    level = cert.get("delta") if cert.get("verified_set") == "level" else 0.0  # 0: the learned set, uncertified
     while running:
         x = torch.tensor([read_state()], dtype=torch.float32)  # [1, n]
         v, dvdx = program(torch.zeros(1), x)  # t = 0: the value over the whole horizon; [1], [1, n]
-        u = nominal(x) if v.item() > margin else safest(x, dvdx[0])  # "avoid": V > 0 is safe
+        u = nominal(x) if v.item() > level + margin else safest(x, dvdx[0])  # "avoid": V > level is safe
         send(u)
 """
 
@@ -49,9 +53,11 @@ META = "reach.json"  # the metadata's name among the archive's extra files
 CALL = "V, dVdx = program(t, x): t [B], x [B, n] float32 on the CPU, B >= 1; V [B], dVdx [B, n]"
 
 
-def export_program(checkpoint: str | Path, out: str | Path, example_batch: int = 8) -> Path:
+def export_program(checkpoint: str | Path, out: str | Path, example_batch: int = 8,
+                   verify_json: str | Path | None = None) -> Path:
     """Write the checkpoint's V and grad_x V as a torch.export program to ``out`` (atomically), checked
-    against the network at B = ``example_batch`` and B = 1 before it is written."""
+    against the network at B = ``example_batch`` and B = 1 before it is written. ``verify_json`` (a report of
+    this checkpoint) puts its certificate in the program's metadata (:func:`certificate_meta`)."""
     if example_batch < 2:  # a batch of 1 would be traced as a constant size
         raise ArgumentError("example_batch", f"must be >= 2, got {example_batch}")
     out = files.prepare(out)
@@ -74,6 +80,7 @@ def export_program(checkpoint: str | Path, out: str | Path, example_batch: int =
                          "boundary must be tensor operations without Python branches on values") from None
     _check(program.module(), value_and_gradient, t, x, checkpoint)
     meta = metadata(ck, checkpoint, system)
+    meta["certificate"] = certificate_meta(verify_json, checkpoint, system) if verify_json is not None else None
     buf = io.BytesIO()
     torch.export.save(program, buf, extra_files={META: json.dumps(meta)})
     return files.write_bytes(out, buf.getbuffer())
@@ -106,6 +113,7 @@ def metadata(ck: dict, checkpoint: str | Path, system) -> dict:
         "system_params": ck.get("system_params") or {},
         "state_names": list(ck["state_names"]),
         "state_bounds": system.state_bounds.tolist(),
+        "verify_bounds": system.verify_bounds.tolist(),  # the box of interest: where a certificate holds
         "horizon": float(ck["horizon"]),
         "mode": ck["mode"],
         "config_digest": ck.get("config_digest"),
@@ -117,6 +125,29 @@ def metadata(ck: dict, checkpoint: str | Path, system) -> dict:
         "torch_version": str(torch.__version__),
         "reach_version": __version__,
     }
+
+
+def certificate_meta(verify_json: str | Path, checkpoint: str | Path, system) -> dict:
+    """The verify report's certificate as the program carries it (``meta["certificate"]``): ``verified_set``
+    (level, whole_box, empty, or failed where the guarantee does not hold), ``delta`` (a number only for a
+    verified level: a deployed filter keeps V above it), ``epsilon``, ``beta``, ``guarantee_holds``, ``reason``
+    when nothing is verified, the method and the verification box (the set is certified inside it only)."""
+    from reachcli.artifacts import read_json
+    from reachcli.certificate import certificate
+
+    r = read_json(verify_json)
+    if not isinstance(r, dict) or "verified_set" not in r:
+        raise ReachError(f"{verify_json}: not a verify report (no 'verified_set')")
+    model = r.get("model")
+    if model is not None and Path(model).exists() and Path(model).resolve() != Path(checkpoint).resolve():
+        raise ReachError(f"{verify_json}: a verify report of {model}, not of {checkpoint}")
+    if r.get("system") not in (None, system.name):
+        raise ReachError(f"{verify_json}: a verify report of {r.get('system')!r}, not of {system.name!r}")
+    cert = certificate(r)
+    return {"verified_set": cert.kind, "delta": cert.delta, "epsilon": r.get("epsilon"), "beta": r.get("beta"),
+            "guarantee_holds": bool(r.get("guarantee_holds")), "reason": cert.reason, "method": r.get("method"),
+            "verify_bounds": system.verify_bounds.tolist(), "verify_json": str(verify_json),
+            "verify_sha256": hashlib.sha256(Path(verify_json).read_bytes()).hexdigest()}
 
 
 def _name_inputs(graph: torch.fx.GraphModule, names: tuple[str, ...]) -> None:

@@ -225,3 +225,29 @@ def test_boundary_with_python_branches_is_refused(tmp_path):
     with pytest.raises(ReachError, match="cannot export the value") as e:
         export_program(ck, tmp_path / "b.pt2")
     assert "\n" not in str(e.value) and not (tmp_path / "b.pt2").exists()
+
+
+def test_program_carries_the_certificate_of_its_verify_report(exported, tmp_path):
+    """``--verify``: the program's reach.json holds the report's certificate, readable with torch alone; a failed
+    guarantee is carried as failed, with no delta for a filter to use."""
+    from reachcli.artifacts import write_json
+
+    ck, _ = exported("drone2d")
+    report = {"verified_set": "level", "delta": 0.42, "epsilon": 1e-3, "beta": 1e-16, "guarantee_holds": True,
+              "method": "scenario", "system": "drone2d", "model": str(ck)}
+    for holds in (True, False):
+        write_json(tmp_path / "verify.json", {**report, "guarantee_holds": holds, "converged": holds})
+        path = export_program(ck, tmp_path / f"p{holds}.pt2", verify_json=tmp_path / "verify.json")
+        extra = {"reach.json": ""}
+        torch.export.load(str(path), extra_files=extra)
+        cert = json.loads(extra["reach.json"])["certificate"]
+        assert cert["epsilon"] == 1e-3 and cert["beta"] == 1e-16 and cert["guarantee_holds"] is holds
+        assert cert["verify_bounds"] == [[-0.5, 3.5], [-4.0, 4.0], [0.0, 12.0]]
+        if holds:
+            assert (cert["verified_set"], cert["delta"], cert["reason"]) == ("level", 0.42, None)
+        else:
+            assert cert["verified_set"] == "failed" and cert["delta"] is None and "converge" in cert["reason"]
+    write_json(tmp_path / "other.json", {**report, "system": "quadrotor"})
+    with pytest.raises(ReachError, match="a verify report of 'quadrotor'"):
+        export_program(ck, tmp_path / "q.pt2", verify_json=tmp_path / "other.json")
+    assert load_program(exported("drone2d")[1])[1]["certificate"] is None  # exported without a report
