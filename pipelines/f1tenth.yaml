@@ -22,7 +22,7 @@ curriculum:
 finetune:
   steps: 10000
 filter:
-  threshold: 0.1          # the level the filters keep V above: 0 grazes the walls in discrete time
+  margin: 0.1             # the filters keep V above the verified delta (or 0) + this: 0 grazes the walls in discrete time
 verify:
   slices:
     # the paper's Fig. 5 state (spec 5.3: (., ., 0, 8, 0, 0, 0)), heading as the slice parameter
