@@ -127,6 +127,7 @@ def test_a_users_own_system_runs_the_whole_chain(tmp_path):
 @pytest.mark.slow
 def test_f1tenth_smoke_pipeline_and_its_safety_filter(tmp_path):
     """The car's chain on its own circuit, the x-y slice over the track, a short filter run and the export."""
+    from reachcli.certificate import certificate
     from reachcli.export import load_program
     from reachcli.stages import filter as flt
 
@@ -139,15 +140,21 @@ def test_f1tenth_smoke_pipeline_and_its_safety_filter(tmp_path):
     out = plots.plot_slice(system, vf, tmp_path / "xy.png", "x", "y", cfg.verify.slices["v8-east"], rollouts=2)
     assert out.stat().st_size > 10_000
     r = flt.run_filter(cfg, p["fin.pt"], tmp_path / "filter.json", episodes=3, filters=("none", "blend", "mpc"),
-                       horizon_s=1.0, log=lambda m: None, latency_samples=5)
+                       horizon_s=1.0, log=lambda m: None, latency_samples=5, verify_json=p["v.json"],
+                       margin=cfg.filter.margin)
     rep = json.loads((tmp_path / "filter.json").read_text(), parse_constant=lambda c: 1 / 0)
     assert rep["episodes"] == 3 and set(rep["filters"]) == {"none", "blend", "mpc"} == set(r["filters"])
+    # the smoke set is (nearly) empty or not verified: the filter starts in the learned set and says why
+    cert = certificate(report)
+    assert rep["start_set"] == ("verified" if cert.verified and rep["start_set_reason"] is None else "learned")
+    assert rep["level_source"] == ("verified" if cert.kind == "level" else "learned")
     keys = {"collision_rate", "mean_distance_m", "intervention_rate", "latency_ms_median", "latency_ms_p99"}
     assert all(keys <= set(f) for f in rep["filters"].values())
     assert (tmp_path / "filter.png").stat().st_size > 10_000
-    r = reach("export", p["fin.pt"], "--out", tmp_path / "car.pt2")
+    r = reach("export", p["fin.pt"], "--out", tmp_path / "car.pt2", "--verify", p["v.json"])
     assert r.returncode == 0, r.stderr
     program, meta = load_program(tmp_path / "car.pt2")
+    assert meta["certificate"]["verified_set"] == cert.kind and meta["certificate"]["delta"] == cert.delta
     x = system.sample_states(16, torch.Generator().manual_seed(0), verify=True)
     v, g = program(torch.zeros(16), x)
     torch.testing.assert_close(v, vf.value(torch.zeros(16), x), rtol=1e-5, atol=1e-5)

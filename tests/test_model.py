@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from conftest import ROOT
 from toy_systems import Pendulum
 
 from reachcli.model import ModelConfig, ValueNetwork
@@ -191,24 +192,28 @@ def test_network_safe_control_and_rollout_costs_equal_the_reference_path():
 
 @pytest.mark.slow
 def test_compiled_policy_step_equals_the_eager_one(monkeypatch):
-    """Big rollouts compile the network's policy step (chunk by chunk, the last one padded): the eager step's
-    states within float rounding; small ones stay eager; REACH_NO_COMPILE=1 turns it off."""
+    """Big rollouts compile the network's policy step (chunk by chunk, the last one padded): at the settings
+    users run (the quadrotor's cpu network, the default chunk, verify's dt and integrator) the eager step's states
+    within float rounding; small ones stay eager; REACH_NO_COMPILE=1 turns it off."""
     from reachcli import valuefn
+    from reachcli.config import load_config
     from reachcli.rollout import policy_rollout, policy_step
 
-    s, m = _quadrotor_net()
-    vf = NetworkValueFunction(m, chunk=128)
-    assert vf.policy_stepper(0.02, "rk4", valuefn.COMPILE_WORK - 1) is None
+    cfg = load_config(ROOT / "pipelines" / "quadrotor.yaml", "cpu")
+    dt, method = cfg.verify.dt, cfg.verify.integrator
+    s, m = _quadrotor_net(width=cfg.model.width)
+    vf = NetworkValueFunction(m)  # the default chunk, as verify builds it
+    assert vf.policy_stepper(dt, method, valuefn.COMPILE_WORK - 1) is None
     monkeypatch.setenv("REACH_NO_COMPILE", "1")
-    assert vf.policy_stepper(0.02, "rk4", valuefn.COMPILE_WORK) is None
+    assert vf.policy_stepper(dt, method, valuefn.COMPILE_WORK) is None
     monkeypatch.delenv("REACH_NO_COMPILE")
-    fast = vf.policy_stepper(0.02, "rk4", valuefn.COMPILE_WORK)
-    x = s.sample_states(300, torch.Generator().manual_seed(9), verify=True)
+    fast = vf.policy_stepper(dt, method, valuefn.COMPILE_WORK)
+    x = s.sample_states(vf.chunk + 300, torch.Generator().manual_seed(9), verify=True)  # a full chunk and a padded one
     for t in (0.0, 0.5):
-        torch.testing.assert_close(fast(t, x), policy_step(s, vf, t, x, 0.02, "rk4"), atol=1e-5, rtol=1e-5)
-    assert not fast.failed and vf.policy_stepper(0.02, "rk4", valuefn.COMPILE_WORK) is fast  # compiled once
+        torch.testing.assert_close(fast(t, x), policy_step(s, vf, t, x, dt, method), atol=1e-5, rtol=1e-5)
+    assert not fast.failed and vf.policy_stepper(dt, method, valuefn.COMPILE_WORK) is fast  # compiled once
     monkeypatch.setattr(valuefn, "COMPILE_WORK", 0)
-    a, _ = policy_rollout(s, vf, x, 0.9, 0.02, "rk4")
+    a, _ = policy_rollout(s, vf, x[:300], 0.3, dt, method)
     monkeypatch.setenv("REACH_NO_COMPILE", "1")
-    b, _ = policy_rollout(s, vf, x, 0.9, 0.02, "rk4")
+    b, _ = policy_rollout(s, vf, x[:300], 0.3, dt, method)
     torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
