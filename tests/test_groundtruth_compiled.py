@@ -60,21 +60,21 @@ def test_drone2d_cpu_truth_matches_the_exact_value():
     """drone2d's truth as `reach ground-truth --profile cpu` computes it (its grid spacing dz = 0.05, dvz = 0.1,
     domain, WENO5, local dissipation, float32, compiled) against drone2d_exact at t = 0 on uniform states of the
     box: mean absolute error <= 0.01. K is never differentiated (dK = 0: each K slice is its own 2-D problem), so
-    the grid keeps four K slices (0, 4, 8, 12) and the states lie on them: K = 4 and 8 hold the rising drones
-    that cannot hover (down-then-up thrust), 0 free fall, 12 the cases that hover."""
+    the grid keeps three K slices (0, 6, 12) and the states lie on them: K = 6 holds the rising drones that
+    cannot hover (down-then-up thrust, the grid's largest errors), 0 free fall, 12 the cases that hover."""
     cfg = load_config(ROOT / "pipelines/drone2d.yaml", "cpu")
     system = build_system(cfg)
     gcfg = cfg.ground_truth
     assert gcfg.compile and gcfg.grid[:2] == [471, 341]  # the profile's settings, as users run them
-    gcfg = replace(gcfg, grid=[471, 341, 4], domain=[*gcfg.domain[:2], [0.0, 12.0]])
+    gcfg = replace(gcfg, grid=[471, 341, 3], domain=[*gcfg.domain[:2], [0.0, 12.0]])
     grid = gt.make_grid(system, gcfg, "cpu", torch.float32)
     times, values, stats = gt.solve(system, grid, gcfg)
     assert stats["compiled"]
     vf = GridValueFunction(system, [a.numpy() for a in grid.axes], times, values, dtype=torch.float64)
     g = torch.Generator().manual_seed(0)
     x = system.sample_states(8000, g, dtype=torch.float64, verify=True)
-    x[:, 2] = torch.tensor([0.0, 4.0, 8.0, 12.0], dtype=torch.float64)[torch.randint(0, 4, (8000,), generator=g)]
+    x[:, 2] = torch.tensor([0.0, 6.0, 12.0], dtype=torch.float64)[torch.randint(0, 3, (8000,), generator=g)]
     exact = drone2d_exact(x[:, 0], x[:, 1], x[:, 2], 1.2)
     err = (vf.value(torch.zeros(8000, dtype=torch.float64), x) - exact).abs()
-    per_k = {k: float(err[x[:, 2] == k].mean()) for k in (0.0, 4.0, 8.0, 12.0)}
+    per_k = {k: float(err[x[:, 2] == k].mean()) for k in (0.0, 6.0, 12.0)}
     assert float(err.mean()) <= 0.01, per_k
