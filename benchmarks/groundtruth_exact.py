@@ -30,9 +30,10 @@ def main() -> None:
     grid = vf.value(torch.zeros(a.states, dtype=torch.float64), x).double()
     err = (grid - exact).abs()
     rising = (x[:, 1] > 0) & (x[:, 2] > 0) & (x[:, 2] < s.gravity)
+    share = float(rising.double().mean())
     print(f"{a.truth}: MAE {float(err.mean()):.4f}, max {float(err.max()):.3f}, mean signed "
-          f"{float((grid - exact).mean()):+.4f}; rising with K < g (vz > 0, 0 < K < g, {float(rising.double().mean()):.1%}"
-          f" of the box): MAE {float(err[rising].mean()):.4f}; elsewhere {float(err[~rising].mean()):.4f}")
+          f"{float((grid - exact).mean()):+.4f}; rising with K < g (vz > 0, 0 < K < g, {share:.1%} of the box): "
+          f"MAE {float(err[rising].mean()):.4f}; elsewhere {float(err[~rising].mean()):.4f}")
     print(f"safe share: grid {float((grid > 0).double().mean()):.2%}, exact {float((exact > 0).double().mean()):.2%}; "
           f"sign disagreements {float(((grid > 0) != (exact > 0)).double().mean()):.3%}")
 
