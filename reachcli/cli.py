@@ -8,6 +8,7 @@ the commands, so ``reach stamp`` and ``--help`` start fast.
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import sys
@@ -352,7 +353,7 @@ def ablation_cmd(
     variant: Annotated[list[str] | None, typer.Option("--variant", help="A variant to run (default: all).")] = None,
 ) -> None:
     """The paper's Table III: each training stage left out in turn, trained and verified in <case>/ablation/."""
-    from reachcli.stages import ablation as abl
+    abl = importlib.import_module("reachcli.stages.ablation")  # the module: reachcli.stages.ablation is its function
 
     case = Case(system, config, profile, set_, seed, device)
     case.start("ablation", case.folder / "ablation")

@@ -172,3 +172,11 @@ def test_bad_label_sets(tmp_path, drone_labels):
     one_line_error(reach("bootstrap", *SMOKE, "--input", boot, "--out", out), "no trajectories")
     assert out.read_text() == "precious"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["b.h5", "boot.h5", "trunc.h5"]
+
+
+def test_the_ablation_command_reaches_its_stage(tmp_path):
+    """`reach ablation` runs the ablation module's function (the package's `ablation` name is the function: the
+    command once failed with AttributeError); an unknown variant is a one-line error before any training."""
+    out = reach("ablation", *SMOKE, "--variant", "no such thing", env={"REACH_ARTIFACTS": str(tmp_path)})
+    assert out.returncode == 2, out.stderr[-500:]
+    assert "no such thing" in out.stderr and "Traceback" not in out.stderr
