@@ -155,6 +155,13 @@ def format_filter(report: dict) -> str:
     return "\n".join("  " + "  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows)
 
 
+def _mdate(path: Path) -> str:
+    """A file's modification date (for reports written before they recorded their own)."""
+    import datetime as dt
+
+    return dt.datetime.fromtimestamp(path.stat().st_mtime, dt.timezone.utc).date().isoformat()
+
+
 def results(root: str | Path = "artifacts", profile: str | None = None) -> str:
     """Every case's pipeline run under ``root`` (``<case>/<profile>[-seed<N>]/verify.json``) as one markdown table:
     verified set, recovered volume, the conformal curve's set at the report's eps, MSE, the pipeline's time, and
@@ -189,8 +196,8 @@ def results(root: str | Path = "artifacts", profile: str | None = None) -> str:
         conf = "-" if best is None else (f"{100 * best['volume']:.2f}% (eps {best['epsilon']:.1e})")
         secs = sum(sec for _, sec, _ in stage_times(path.parent))
         mse = "-" if gt.get("mse") is None else f"{gt['mse']:.4f}"
+        date = (r.get("created") or "")[:10] or f"{_mdate(path)} (file)"
         cells = [path.parent.parent.name, prof, str(r.get("seed", "")), cert.text(), rec, conf, mse,
-                 f"{secs / 60:.1f} min", (r.get("created") or "-")[:10], r.get("commit") or "-",
-                 str(r.get("torch_threads", "-"))]
+                 f"{secs / 60:.1f} min", date, r.get("commit") or "-", str(r.get("torch_threads", "-"))]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
