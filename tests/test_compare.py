@@ -105,7 +105,9 @@ def test_the_ablation_runs_for_a_case_without_a_ground_truth(tmp_path):
     assert all(r["mse"] is None and r["fp"] is None for r in rows)
     assert not (tmp_path / "groundtruth.h5").exists()
     text = format_table(rows, "fig4", "quadrotor")
-    assert "paper (quadrotor): full 93.69%" in text and text.count("\n") == 3
+    failed = [r["variant"] for r in rows if r["not_verified"]]  # one line each says why (at smoke size, likely)
+    assert "paper (quadrotor): full 93.69%" in text and text.count("\n") == 3 + len(failed)
+    assert all(f"{v}: not verified: " in text for v in failed)
 
 
 def test_an_interrupted_barrier_training_resumes_from_its_partial_checkpoint(tmp_path, monkeypatch):

@@ -182,7 +182,8 @@ def test_drone2d_points_known_by_hand():
     tol = torch.tensor([row[6] for row in POINTS], dtype=torch.float64)
     assert bool((err <= tol).all()), [(row[:4], float(e)) for row, e in zip(POINTS, err, strict=True) if e > row[6]]
     # halving the cells brings the grid closer to the closed forms where the coarse grid was off
-    coarse = grid_errors(drone2d_grid(*COARSE), POINTS)  # (the slices below solve it again: 2 s)
+    coarse_vf = drone2d_grid(*COARSE)
+    coarse = grid_errors(coarse_vf, POINTS)
     off = coarse > 0.01
     assert int(off.sum()) >= 3 and bool((err[off] < 0.6 * coarse[off]).all())
     err = grid_errors(vf, FINE_ONLY)
@@ -191,7 +192,6 @@ def test_drone2d_points_known_by_hand():
     # states whose apex and final height balance (the switch of down-then-up thrust): about first order in the
     # cell there (mean 0.042 on the coarse grid, 0.018 here, 0.011 at the cpu profile's cells, which
     # test_groundtruth_compiled.py holds to an MAE of 0.01 over the box), so it is held to converging
-    coarse_vf = drone2d_grid(*COARSE)
     for k in (0.0, 6.0, 12.0):
         for t in (0.0, 0.6):
             e = slice_errors(vf, k, t)
