@@ -265,7 +265,8 @@ def filter_cmd(
     seed: SeedOpt = None, device: DeviceOpt = None, out: OutOpt = None, checkpoint: CheckpointOpt = None,
     verify_json: Annotated[Path | None, typer.Option("--verify", help="verify.json: start inside its set.")] = None,
     episodes: Annotated[int | None, typer.Option("--episodes", help="Episodes per filter (filter.episodes).")] = None,
-    filters: Annotated[str | None, typer.Option("--filters", help="Comma-separated: none,switch,blend,mpc.")] = None,
+    filters: Annotated[str | None, typer.Option(
+        "--filters", help="Comma-separated: none,switch,blend,lookahead,mpc.")] = None,
 ) -> None:
     """The learned value as a safety filter: a racing nominal controller, unfiltered and filtered, over episodes."""
     from reachcli.report import format_filter

@@ -220,12 +220,15 @@ class FilterConfig:
     horizon: PosFloat = 25.0  # seconds per episode (the paper's 25 s)
     dt: PosFloat = 0.01  # control and integration step
     integrator: Integrator = "rk4"
-    filters: list[Literal["none", "switch", "blend", "mpc"]] = field(
-        default_factory=lambda: ["none", "switch", "blend", "mpc"])
+    filters: list[Literal["none", "switch", "blend", "lookahead", "mpc"]] = field(
+        default_factory=lambda: ["none", "switch", "blend", "lookahead", "mpc"])
     gamma: PosFloat = 1.0  # the blending filter's grad V . f >= -gamma V (the paper's gamma = 1)
     threshold: float | None = None  # the level the filters keep V above; None: the verified delta + margin
     margin: float = 0.0  # added to the verified delta (or to 0, the learned set's level) when threshold is None
     latency_samples: PosInt = 100  # single states timed per filter (median and 99th percentile)
+    lookahead_steps: PosInt = 10  # the lookahead's horizon, in steps of filter.dt
+    lookahead_samples: Annotated[int, Range(ge=2)] = 32  # held controls it scores: nominal, safe, perturbations
+    lookahead_noise: Annotated[float, Range(ge=0)] = 0.3  # their Gaussian spread, in half-widths of the box
 
 
 def digest_of(data: dict, sections: tuple[str, ...] | None = None) -> str:

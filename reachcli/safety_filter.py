@@ -11,6 +11,12 @@ verified closed loop does, :func:`reachcli.rollout.policy_step`), the dynamics a
   ``grad V . f(x, u) >= -gamma (V - threshold)``; dV/dt is left out on purpose (a horizon-T value used over
   long episodes). Where no box control meets it, the box control that maximises ``grad V . f``; where grad V
   gives no direction at all (G^T grad V = 0) below the level, the learned safe control, as ``switch``.
+* ``lookahead``: a short sampled search that reads V's level, not its slope. From each state, ``samples``
+  controls held for ``steps`` steps of ``dt`` (the nominal, the learned safe control, and perturbations of each)
+  are rolled out with the true dynamics and scored by the dynamic programming principle,
+  ``J = min(min_{k <= h} l(x_k), V(x_h, t))``; the nominal is kept where its own ``J >= threshold``, else the
+  first control of the best-scoring candidate. V at the end state is read at the same ``t`` (a full horizon
+  again, so that the kept level carries over from step to step, not a horizon shrinking by h dt).
 * :class:`MPCFilter` (``mpc``): ``switch`` with V replaced by the online sampling MPC's estimate (Alg. 1).
 """
 
@@ -22,10 +28,10 @@ import torch
 
 from reachcli.config import MPCConfig
 from reachcli.labels import mpc
-from reachcli.rollout import clip_to_box
+from reachcli.rollout import clip_to_box, step
 from systems.base import ControlAffineSystem, System
 
-KINDS = ("none", "switch", "blend")
+KINDS = ("none", "switch", "blend", "lookahead")
 
 
 def value_and_gradient(vf, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -90,15 +96,21 @@ class SafetyFilter:
     """
 
     def __init__(self, value_function, system: System, gamma: float = 1.0, kind: str = "blend",
-                 threshold: float = 0.0) -> None:
+                 threshold: float = 0.0, *, steps: int = 10, samples: int = 32, dt: float = 0.01,
+                 noise: float = 0.3, method: str = "rk4", generator: torch.Generator | None = None) -> None:
         if kind not in KINDS:
             raise ValueError(f"unknown safety filter {kind!r} (expected one of {KINDS})")
         if system.mode != "avoid":
             raise ValueError(f"system {system.name}: a safety filter needs an avoid problem, not {system.mode!r}")
         if not (math.isfinite(gamma) and gamma >= 0) or not math.isfinite(threshold):
             raise ValueError(f"the filter needs gamma >= 0 and a finite threshold, got {gamma}, {threshold}")
+        if not (steps >= 1 and samples >= 2 and dt > 0 and noise >= 0):
+            raise ValueError(f"the lookahead needs steps >= 1, samples >= 2, dt > 0 and noise >= 0, got {steps}, "
+                             f"{samples}, {dt}, {noise}")
         self.vf, self.system, self.kind = value_function, system, kind
         self.gamma, self.threshold = float(gamma), float(threshold)
+        self.steps, self.samples, self.dt, self.noise, self.method = int(steps), int(samples), float(dt), noise, method
+        self.generator = generator
         self.last_intervened: torch.Tensor | None = None
         self.last_value: torch.Tensor | None = None
 
@@ -111,6 +123,8 @@ class SafetyFilter:
             self.last_value = torch.full((x.shape[0],), math.nan, dtype=x.dtype, device=x.device)
             return u0
         xc = clip_to_box(s, x)
+        if self.kind == "lookahead":
+            return self._lookahead(t, x, xc, u0)
         if self.kind == "switch":
             v = self.vf.value(t, xc).to(x.dtype)
             low = v < self.threshold
@@ -137,6 +151,47 @@ class SafetyFilter:
         if bool(flat.any()):
             u[flat] = s.clamp_control(x[flat], self.vf.safe_control(t[flat], xc[flat]).to(x.dtype))
         self.last_intervened = (u != u0).any(-1)  # only where the control changed
+        return u
+
+
+    def candidates(self, t: torch.Tensor, x: torch.Tensor, xc: torch.Tensor, u0: torch.Tensor) -> torch.Tensor:
+        """``[K, B, m]`` held controls: the nominal, the learned safe control, then perturbations of the two in turn
+        (Gaussian, ``noise`` x the box's half-width), clamped to the state's box."""
+        s, k = self.system, self.samples
+        u_safe = s.clamp_control(x, self.vf.safe_control(t, xc).to(x.dtype))
+        if k == 2:
+            return torch.stack([u0, u_safe])
+        if self.generator is None or self.generator.device != x.device:
+            self.generator = torch.Generator(device=x.device).manual_seed(0)
+        lo, hi = s.control_box(x)
+        centre = torch.stack([u0, u_safe]).repeat((k - 2 + 1) // 2, 1, 1)[:k - 2]
+        eps = torch.randn(centre.shape, generator=self.generator, dtype=x.dtype, device=x.device)
+        moved = centre + eps * (self.noise * 0.5 * (hi - lo)).to(x.dtype)
+        return torch.cat([u0[None], u_safe[None], torch.maximum(torch.minimum(moved, hi), lo)])
+
+    def scores(self, t: torch.Tensor, x: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
+        """``[K, B]``: J = min(min_{k <= h} l(x_k), V(x_h, t)) of each held candidate (-inf where not finite)."""
+        s = self.system
+        k, b, m = cand.shape
+        xs = x.unsqueeze(0).expand(k, b, x.shape[-1]).reshape(k * b, -1)
+        us = cand.reshape(k * b, m)
+        cost = s.boundary(xs)
+        for _ in range(self.steps):
+            xs = step(s, xs, s.clamp_control(xs, us), self.dt, self.method)
+            cost = torch.minimum(cost, s.boundary(xs))
+        tt = t.repeat(k).to(xs.dtype)
+        j = torch.minimum(cost, self.vf.value(tt, clip_to_box(s, xs)).to(cost.dtype))
+        j = torch.where(torch.isfinite(j) & torch.isfinite(xs).all(-1), j, -math.inf)
+        return j.reshape(k, b)
+
+    def _lookahead(self, t: torch.Tensor, x: torch.Tensor, xc: torch.Tensor, u0: torch.Tensor) -> torch.Tensor:
+        cand = self.candidates(t, x, xc, u0)
+        j = self.scores(t, x, cand)
+        keep = j[0] >= self.threshold
+        best = cand[j.argmax(0), torch.arange(x.shape[0], device=x.device)]
+        u = torch.where(keep.unsqueeze(-1), u0, best)
+        self.last_value = j[0].to(x.dtype)  # the nominal's score
+        self.last_intervened = (u != u0).any(-1)
         return u
 
 

@@ -425,3 +425,41 @@ def test_blend_falls_back_to_the_safe_control_where_the_gradient_is_flat():
     u = f.control(torch.zeros(3, dtype=torch.float64), x, u_nom)
     assert u[:, 0].tolist() == [1.0, -1.0, 1.0]
     assert f.last_intervened.tolist() == [True, False, False]  # the third: the safe control is the nominal
+
+
+# ---- the lookahead filter (F1TENTH issue, item 1) --------------------------------------------------------
+def test_the_lookahead_scores_by_the_dynamic_programming_principle():
+    """J of a held control = min(min_k l(x_k), V(x_h, t)), recomputed here step by step with the exact value."""
+    from reachcli.rollout import step
+
+    s = WallRacer()
+    vf = ExactDI(s)
+    f = SafetyFilter(vf, s, kind="lookahead", threshold=0.1, steps=7, samples=6, dt=0.05, method="rk4")
+    x = torch.tensor([[0.6, -1.2], [1.5, 0.3]], dtype=torch.float64)
+    t = torch.zeros(2, dtype=torch.float64)
+    cand = f.candidates(t, x, x, torch.tensor([[-1.0], [0.2]], dtype=torch.float64))
+    assert cand.shape == (6, 2, 1) and bool((cand.abs() <= 1).all())
+    assert cand[0, :, 0].tolist() == [-1.0, 0.2] and cand[1, :, 0].tolist() == [1.0, 1.0]  # nominal, then safe
+    j = f.scores(t, x, cand)
+    for k in range(6):
+        xs, low = x.clone(), s.boundary(x)
+        for _ in range(7):
+            xs = step(s, xs, cand[k], 0.05, "rk4")
+            low = torch.minimum(low, s.boundary(xs))
+        torch.testing.assert_close(j[k], torch.minimum(low, vf.value(t, xs)))
+
+
+def test_the_lookahead_keeps_the_double_integrator_off_its_wall():
+    """From V(x, 0) > 0.2, the nominal (u = -1) hits the wall within 5 s; the lookahead, reading only V's level at
+    the end of 0.1 s, never does, keeps the nominal where it clears the level, and intervenes only where the
+    control changed."""
+    s, vf, x0 = wall_starts()
+    res = stage.evaluate_filters(s, vf, s.nominal_controller(), x0, ("lookahead",), 0.01, 600, threshold=0.1,
+                                 method="rk4", generator=torch.Generator().manual_seed(0),
+                                 lookahead={"steps": 10, "samples": 8})
+    ep = res["lookahead"]
+    assert not bool(ep.collided.any()) and bool((ep.path[..., 0] > 0).all())
+    assert bool((ep.driven == 600).all())
+    rate = float(ep.intervened.sum() / ep.driven.sum())
+    assert 0.2 < rate < 1.0, rate
+    assert float(ep.value.min()) > 0.0  # V(x, 0) stays positive along every episode

@@ -29,7 +29,7 @@ from reachcli.stages.common import build_system, resolve_device
 from reachcli.stages.evaluate import read_report, same_system
 from systems.base import System
 
-FILTERS = ("none", "switch", "blend", "mpc")
+FILTERS = ("none", "switch", "blend", "lookahead", "mpc")
 MPC_ITERATIONS = 2  # online, warm-started from the previous step's plan: config.mpc.iterations is for labels
 MAX_POINTS = 500  # trajectory points kept per episode for the plot
 
@@ -48,13 +48,19 @@ class Episodes:
 
 def make_filter(name: str, system: System, vf, gamma: float = 1.0, threshold: float = 0.0,
                 mpc_cfg: MPCConfig | None = None, generator: torch.Generator | None = None,
-                mpc_iterations: int = MPC_ITERATIONS, dt: float | None = None):
+                mpc_iterations: int = MPC_ITERATIONS, dt: float | None = None, lookahead: dict | None = None):
     """A filter by name: a :class:`SafetyFilter` kind, or ``mpc`` (needs ``mpc_cfg`` and ``generator``; ``dt``,
-    the time between its calls, advances its warm start)."""
+    the time between its calls, advances its warm start). ``lookahead``: the lookahead's ``steps``, ``samples``,
+    ``noise`` and ``method`` (its step is ``dt``)."""
     if name == "mpc":
         if mpc_cfg is None or generator is None:
             raise ValueError("the mpc filter needs an MPC config and a generator")
         return MPCFilter(system, mpc_cfg, generator, mpc_iterations, threshold, dt)
+    if name == "lookahead":  # its own stream, derived without drawing from the one the mpc filter uses
+        own = None if generator is None else torch.Generator(device=generator.device).manual_seed(
+            rng.stream_seed(generator.initial_seed(), 7))
+        return SafetyFilter(vf, system, gamma, name, threshold, dt=float(dt if dt is not None else 0.01),
+                            generator=own, **(lookahead or {}))
     return SafetyFilter(vf, system, gamma, name, threshold)
 
 
@@ -112,11 +118,13 @@ def evaluate_filters(system: System, vf, nominal: Callable, x0: torch.Tensor, fi
                      steps: int, *, gamma: float = 1.0, threshold: float = 0.0, method: str = "euler",
                      mpc_cfg: MPCConfig | None = None, generator: torch.Generator | None = None,
                      mpc_iterations: int = MPC_ITERATIONS, keep_every: int = 1,
-                     on_step: Callable[[str, int, int], None] | None = None) -> dict[str, Episodes]:
+                     on_step: Callable[[str, int, int], None] | None = None,
+                     lookahead: dict | None = None) -> dict[str, Episodes]:
     """Each filter's episodes from the same start states ``x0 [B, n]`` (the stage's core, no files)."""
     out = {}
     for name in filters:
-        filt = make_filter(name, system, vf, gamma, threshold, mpc_cfg, generator, mpc_iterations, dt)
+        look = {"method": method, **(lookahead or {})}
+        filt = make_filter(name, system, vf, gamma, threshold, mpc_cfg, generator, mpc_iterations, dt, look)
         hook = (lambda k, c, name=name: on_step(name, k, c)) if on_step is not None else None
         out[name] = run_episodes(system, vf, nominal, filt, x0, dt, steps, method, keep_every, hook)
     return out
@@ -275,15 +283,18 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
                 if k == steps:
                     done["n"] += steps
 
+            fc = config.filter
+            look = {"steps": fc.lookahead_steps, "samples": fc.lookahead_samples, "noise": fc.lookahead_noise,
+                    "method": method}
             results = evaluate_filters(system, vf, nominal, x0, filters, dt, steps, gamma=gamma, threshold=level,
                                        method=method, mpc_cfg=config.mpc, generator=g, mpc_iterations=mpc_iterations,
-                                       keep_every=max(1, steps // MAX_POINTS), on_step=on_step)
+                                       keep_every=max(1, steps // MAX_POINTS), on_step=on_step, lookahead=look)
         lat = {}
         for name, ep in results.items():
             pool = ep.path.reshape(-1, ep.path.shape[-1])
             pool = pool[torch.isfinite(pool).all(-1) & (system.boundary(pool) > 0)]
             pick = torch.randperm(pool.shape[0], generator=g, device=pool.device)[:latency_samples]
-            filt = make_filter(name, system, vf, gamma, level, config.mpc, g, mpc_iterations)
+            filt = make_filter(name, system, vf, gamma, level, config.mpc, g, mpc_iterations, dt, look)
             lat[name] = latency(filt, nominal, pool[pick])
     report = {
         "system": system.name,
