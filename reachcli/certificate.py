@@ -69,23 +69,19 @@ def certificate(report: dict) -> Certificate:
     return Certificate(kind)
 
 
-def recovered(report: dict, section: dict | None = None, key: str = "recovered_volume") -> float | None:
-    """``section[key]`` (the report itself by default) where the report certifies its set (or certifies that none
-    is verified: an empty set's volume is 0), else None: a failed guarantee has no recovered volume."""
-    if certificate(report).kind == "failed":
-        return None
-    return (report if section is None else section).get(key)
-
-
 def table_fields(report: dict) -> dict:
     """What a table row (compare, ablation) reads of a verify report: the set, its recovered volumes and FP rate
     where it is verified, and ``not_verified`` (the reason) where its guarantee failed."""
     cert = certificate(report)
+    failed = cert.kind == "failed"  # no recovered volume (an empty set's is 0: it certifies that none is verified)
     truth = report.get("ground_truth") or {}
-    first = next(iter((report.get("slices") or {}).values()), None)
-    return {"verified_set": cert.kind, "delta": cert.delta,
-            "not_verified": cert.reason if cert.kind == "failed" else None,
-            "recovered_volume": recovered(report), "recovered_of_true": recovered(report, truth, "recovered_of_true"),
-            "fp_rate": recovered(report, truth, "fp_rate"),
-            "slice_recovered": recovered(report, first) if first else None,
+    first = next(iter((report.get("slices") or {}).values()), None) or {}
+
+    def held(section: dict, key: str) -> float | None:
+        return None if failed else section.get(key)
+
+    return {"verified_set": cert.kind, "delta": cert.delta, "not_verified": cert.reason if failed else None,
+            "recovered_volume": held(report, "recovered_volume"),
+            "recovered_of_true": held(truth, "recovered_of_true"), "fp_rate": held(truth, "fp_rate"),
+            "slice_recovered": held(first, "recovered_volume"),
             "commit": report.get("commit"), "created": report.get("created")}
