@@ -22,8 +22,9 @@ from reachcli.valuefn import ValueFunction, locate
 from systems.base import System
 
 
-def solve_pairs(system: System, cfg: GroundTruthConfig, device, dtype, on_step=None):
-    """W on the pair grid at every stored time: ``(axes, times, W, stats, decomposition)``."""
+def solve_pairs(system: System, cfg: GroundTruthConfig, device, dtype, on_step=None, fast: bool = True):
+    """W on the pair grid at every stored time: ``(axes, times, W, stats, decomposition)`` (``fast``: see
+    :func:`reachcli.groundtruth.solve`)."""
     dec = system.decomposition()
     if dec is None:
         raise ReachError(f"ground-truth: {system.name} has no decomposition (use ground_truth.method: grid)")
@@ -31,7 +32,7 @@ def solve_pairs(system: System, cfg: GroundTruthConfig, device, dtype, on_step=N
     if abs(float(sub.horizon) - float(system.horizon)) > 1e-12:
         raise ReachError(f"ground-truth: {system.name}'s pair subsystem has another horizon")
     grid = gt.make_grid(sub, cfg, device, dtype)
-    times, values, stats = gt.solve(sub, grid, cfg, on_step, obstacle=False)
+    times, values, stats = gt.solve(sub, grid, cfg, on_step, obstacle=False, fast=fast)
     axes = [a.cpu().numpy().astype(np.float64) for a in grid.axes]
     return axes, times, values, stats, dec
 

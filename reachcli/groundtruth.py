@@ -22,7 +22,7 @@ import torch
 
 from reachcli.config import GroundTruthConfig
 from reachcli.errors import ReachError
-from systems.base import System
+from systems.base import ControlAffineSystem, System
 
 WENO_EPS = 1e-6
 
@@ -157,6 +157,82 @@ def hamiltonian_rate(
     return system.hamiltonian(states, torch.stack(cols, -1)) + diss
 
 
+@dataclass
+class AffineTerms:
+    """A control-affine system's f0 and G on the grid, one tensor per nonzero entry (the solver's fast path).
+
+    The states do not move, so f0(x), G(x) and the control box are evaluated once; a step then needs no
+    ``[..., n]`` costate at all: H = sum_i p_i f0_i + sum_j g_j u*_j with g_j = sum_i p_i G_ij, which the
+    compiler fuses with the WENO derivatives (1.6-2x faster than stacking p for the generic Hamiltonian).
+    """
+
+    f0: list[tuple[int, torch.Tensor]]  # (i, f0_i) for the columns that are not zero everywhere
+    gains: list[list[tuple[int, torch.Tensor]]]  # per control j: (i, G_ij) for the entries not zero everywhere
+    lo: list[torch.Tensor]
+    hi: list[torch.Tensor]
+    sign: float  # +1: the control maximises (avoid), -1: it minimises (reach)
+
+    def hamiltonian(self, cols: list[torch.Tensor | None]) -> torch.Tensor:
+        """ControlAffineSystem.hamiltonian from the costate's columns (None: a zero column)."""
+        hf = None
+        for i, f in self.f0:
+            if cols[i] is not None:
+                hf = cols[i] * f if hf is None else hf + cols[i] * f
+        hu = None
+        for terms, lo, hi in zip(self.gains, self.lo, self.hi, strict=True):
+            g = None
+            for i, gij in terms:
+                if cols[i] is not None:
+                    g = cols[i] * gij if g is None else g + cols[i] * gij
+            if g is not None:
+                gu = g * torch.where(self.sign * g >= 0, hi, lo)
+                hu = gu if hu is None else hu + gu
+        parts = [h for h in (hf, hu) if h is not None]
+        if not parts:
+            return torch.zeros_like(next(c for c in cols if c is not None))
+        return parts[0] + parts[1] if len(parts) == 2 else parts[0]
+
+
+def affine_terms(system: System, states: torch.Tensor) -> AffineTerms | None:
+    """The fast path's precomputed terms, or None where it does not apply (a Hamiltonian of the system's own)."""
+    cls = type(system)
+    if not isinstance(system, ControlAffineSystem) or cls.hamiltonian is not ControlAffineSystem.hamiltonian:
+        return None
+    f0 = system.open_loop_dynamics(states)
+    jac = system.control_jacobian(states)
+    lo, hi = system.control_box(states)
+
+    def nonzero(t: torch.Tensor) -> bool:
+        return bool((t != 0).any())
+
+    n, m = f0.shape[-1], jac.shape[-1]
+    return AffineTerms(
+        f0=[(i, f0[..., i].contiguous()) for i in range(n) if nonzero(f0[..., i])],
+        gains=[[(i, jac[..., i, j].contiguous()) for i in range(n) if nonzero(jac[..., i, j])] for j in range(m)],
+        lo=[lo[..., j].contiguous() for j in range(m)],
+        hi=[hi[..., j].contiguous() for j in range(m)],
+        sign=float(system.sign),
+    )
+
+
+def affine_rate(
+    terms: AffineTerms, v: torch.Tensor, spacings: list[float], alpha_cols: list[torch.Tensor], scheme: str,
+    active: list[int], periodic: tuple[bool, ...] = (),
+) -> torch.Tensor:
+    """:func:`hamiltonian_rate` for a control-affine system, from :class:`AffineTerms` (the same numbers up to
+    the order of the sums; tests hold it to the generic path)."""
+    cols: list[torch.Tensor | None] = [None] * len(spacings)
+    diss = None
+    for i in active:
+        left, right = upwind_derivatives(v, i, spacings[i], scheme, bool(periodic and periodic[i]))
+        cols[i] = 0.5 * (left + right)
+        d = 0.5 * alpha_cols[i] * (right - left)
+        diss = d if diss is None else diss + d
+    if diss is None:
+        return torch.zeros_like(v)
+    return terms.hamiltonian(cols) + diss
+
+
 def max_step(alpha: torch.Tensor, spacings: list[float], cfl: float) -> float:
     """The CFL-limited time step: cfl / max_x sum_i alpha_i / dx_i."""
     inv = torch.tensor([1.0 / s for s in spacings], dtype=alpha.dtype, device=alpha.device)
@@ -209,11 +285,13 @@ def solve(
     cfg: GroundTruthConfig,
     on_step: Callable[[float, int], None] | None = None,
     obstacle: bool = True,
+    fast: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, dict]:
     """V on the grid at the stored times (paper clock, descending from T to 0) and solver statistics.
 
     ``obstacle=False`` drops the min with l: the value of the terminal cost alone (used by
-    decompositions that need the value of reaching the target exactly at a time).
+    decompositions that need the value of reaching the target exactly at a time). ``fast=False`` takes the
+    generic Hamiltonian for a control-affine system too (the plain path the fast one is tested against).
     """
     states = grid.states()
     target = system.boundary(states)
@@ -229,8 +307,15 @@ def solve(
     n_save = max(1, int(round(big_t / cfg.save_every)))
     save_s = np.linspace(0.0, big_t, n_save + 1)  # time-to-go of stored slices
 
-    def rate(v: torch.Tensor) -> torch.Tensor:
-        return hamiltonian_rate(system, states, v, spacings, alpha, cfg.scheme, active, grid.periodic)
+    terms = affine_terms(system, states) if fast else None
+    if terms is not None:
+        alpha_cols = [alpha[..., i].contiguous() for i in range(system.state_dim)]
+
+        def rate(v: torch.Tensor) -> torch.Tensor:
+            return affine_rate(terms, v, spacings, alpha_cols, cfg.scheme, active, grid.periodic)
+    else:
+        def rate(v: torch.Tensor) -> torch.Tensor:
+            return hamiltonian_rate(system, states, v, spacings, alpha, cfg.scheme, active, grid.periodic)
 
     def step(v: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
         if cfg.integrator == "euler":
@@ -260,7 +345,7 @@ def solve(
             raise ReachError(f"ground-truth: the solution became non-finite by time-to-go {s:.4f}")
         out.append(v.cpu().numpy().copy())
     stats = {"steps": steps, "max_dt": dt_max, "seconds": time.perf_counter() - start,
-             "grid_shape": list(grid.shape),
+             "grid_shape": list(grid.shape), "path": "affine" if terms is not None else "generic",
              "compiled": bool(cfg.compile and getattr(step_fn, "compiled", lambda: False)())}
     times = big_t - save_s  # paper clock: T, ..., 0
     return times, np.stack(out), stats

@@ -3,13 +3,14 @@
 import numpy as np
 import pytest
 import torch
-from toy_systems import DoubleIntegrator, drone2d_exact
+from toy_systems import DoubleIntegrator, Pendulum, drone2d_exact
 
 from reachcli import groundtruth as gt
 from reachcli.config import GroundTruthConfig, load_config
 from reachcli.errors import ReachError
 from reachcli.valuefn import GridValueFunction
 from systems import Drone2D
+from systems.base import ControlAffineSystem
 
 
 def solve(system, grid, domain, **kw):
@@ -243,3 +244,68 @@ def test_grid_errors_are_named():
         gt.make_grid(s, GroundTruthConfig(grid=[5, 5, 5], domain=[[0, 1], [1, 0], [0, 1]]), "cpu", torch.float32)
     with pytest.raises(ReachError, match="config key 'ground_truth.scheme' must be one of 'weno5', 'eno2', 'upwind1'"):
         load_config(None, None, ["ground_truth.scheme=weno9"], system="drone2d")
+
+
+class _TwoControls(ControlAffineSystem):
+    """Two controls, a state-dependent box and G: what the fast path's precomputed terms must carry."""
+
+    name = "two_controls"
+    state_names = ("x", "y")
+    control_names = ("a", "b")
+    horizon = 0.5
+
+    @property
+    def state_bounds(self) -> torch.Tensor:
+        return torch.tensor([[-1.0, 1.0], [-1.0, 1.0]], dtype=torch.float64)
+
+    @property
+    def control_bounds(self) -> torch.Tensor:
+        return torch.tensor([[-1.0, 1.0], [-0.5, 2.0]], dtype=torch.float64)
+
+    def control_box(self, x):
+        lo, hi = super().control_box(x)
+        return lo, hi * (1.0 + 0.5 * torch.tanh(x[..., :1]))
+
+    def open_loop_dynamics(self, x):
+        return torch.stack([x[..., 1], -x[..., 0] + 0.3 * x[..., 1] ** 2], -1)
+
+    def control_jacobian(self, x):
+        one = torch.ones_like(x[..., 0])
+        return torch.stack([torch.stack([0.2 * one, torch.zeros_like(one)], -1),
+                            torch.stack([1.0 + 0.5 * x[..., 0], 0.7 * one], -1)], -2)
+
+    def boundary(self, x):
+        return 0.6 - x.norm(dim=-1)
+
+
+class _OwnHamiltonian(_TwoControls):
+    def hamiltonian(self, x, p):
+        return ControlAffineSystem.hamiltonian(self, x, p)
+
+
+@pytest.mark.parametrize("case", ["avoid", "reach", "pendulum", "two-controls", "drone2d-local"])
+def test_the_affine_fast_path_equals_the_generic_hamiltonian(case):
+    """The solver's precomputed f0 / G path (the default for control-affine systems) gives the generic
+    Hamiltonian's values, eager: the same numbers up to the order of the sums (1e-12 of max |V| in float64)."""
+    system, grid, domain, kw = {
+        "avoid": (DoubleIntegrator("avoid"), [41, 36], DOMAIN, {}),
+        "reach": (DoubleIntegrator("reach"), [41, 36], DOMAIN, {}),
+        "pendulum": (Pendulum(), [40, 41], None, {}),
+        "two-controls": (_TwoControls(), [33, 31], [[-1.5, 1.5], [-1.5, 1.5]], {"dissipation": "local"}),
+        "drone2d-local": (Drone2D(), [48, 35, 3], [[-13.0, 10.5], [-17.0, 17.0], [0.0, 12.0]],
+                          {"dissipation": "local"}),
+    }[case]
+    cfg = GroundTruthConfig(grid=grid, domain=domain, compile=False, save_every=0.1, **kw)
+    g = gt.make_grid(system, cfg, "cpu", torch.float64)
+    _, fast, s_fast = gt.solve(system, g, cfg)
+    _, plain, s_plain = gt.solve(system, g, cfg, fast=False)
+    assert (s_fast["path"], s_plain["path"]) == ("affine", "generic")
+    assert np.abs(fast - plain).max() <= 1e-12 * np.abs(plain).max()
+    assert np.abs(fast[-1] - fast[0]).max() > 0.05  # the value moved: the Hamiltonian was not zero
+
+
+def test_a_system_with_its_own_hamiltonian_takes_the_generic_path():
+    cfg = GroundTruthConfig(grid=[9, 9], domain=[[-1.5, 1.5], [-1.5, 1.5]], compile=False, save_every=0.1)
+    system = _OwnHamiltonian()
+    _, _, stats = gt.solve(system, gt.make_grid(system, cfg, "cpu", torch.float64), cfg)
+    assert stats["path"] == "generic"

@@ -30,30 +30,36 @@ CASES = {
 }
 
 
-def _solve(config, grid, compile_: bool):
+def _solve(config, grid, compile_: bool, fast: bool = True):
     cfg = load_config(ROOT / config, "cpu")
     system = build_system(cfg)
     gcfg = replace(cfg.ground_truth, grid=grid, compile=compile_)
     dtype = getattr(torch, gcfg.dtype)
     if system.decomposition() is not None:
-        _, times, values, stats, _ = decomposition.solve_pairs(system, gcfg, "cpu", dtype)
+        _, times, values, stats, _ = decomposition.solve_pairs(system, gcfg, "cpu", dtype, fast=fast)
     else:
-        times, values, stats = gt.solve(system, gt.make_grid(system, gcfg, "cpu", dtype), gcfg)
+        times, values, stats = gt.solve(system, gt.make_grid(system, gcfg, "cpu", dtype), gcfg, fast=fast)
     return times, values, stats
 
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_the_compiled_solver_equals_the_eager_one(case):
-    """compile on (the default) and off give the same V at every stored time, to 1e-5 of max |V|, and the
-    compiled run did compile (a silent fallback to eager would make this test pass for nothing)."""
+    """What users run (compile on, the control-affine fast path) against the plain path (eager, the generic
+    Hamiltonian): the same V at every stored time, to 1e-5 of max |V|; and the run did compile on the fast path
+    (a silent fallback to eager, or to the generic path, would make this test pass for nothing)."""
     config, grid = CASES[case]
     t_on, v_on, s_on = _solve(config, grid, True)
-    t_off, v_off, s_off = _solve(config, grid, False)
+    t_off, v_off, s_off = _solve(config, grid, False, fast=False)
     assert s_on["compiled"] and not s_off["compiled"]
+    assert (s_on["path"], s_off["path"]) == ("affine", "generic")
     np.testing.assert_array_equal(t_on, t_off)
     scale = float(np.abs(v_off).max())
     err = np.abs(v_on - v_off).reshape(len(t_on), -1).max(1)
     assert float(err.max()) <= 1e-5 * scale, (case, err.tolist(), scale)
+    if case == "drone2d":  # the generic path compiled: what a system with its own Hamiltonian runs
+        t_gen, v_gen, s_gen = _solve(config, grid, True, fast=False)
+        assert s_gen["compiled"] and s_gen["path"] == "generic"
+        assert float(np.abs(v_gen - v_off).max()) <= 1e-5 * scale
 
 
 def test_drone2d_cpu_truth_matches_the_exact_value():
