@@ -154,6 +154,22 @@ class F1Tenth(ControlAffineSystem):
                              torch.where(kin, torch.tan(delta) / big_l, p1 - p0), torch.where(kin, zero, b1 - b0)], -1)
         return torch.stack([steer, accel], -1)
 
+    def dynamics(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Closed form, f0 + G u with one yaw / slip evaluation at the commanded acceleration (f0 and G take three):
+        the rollouts' hot loop (MPC labels, verification, the filters). Tests hold it to f0 + G u."""
+        delta, v, psi, psidot, beta = x[..., 2], x[..., 3], x[..., 4], x[..., 5], x[..., 6]
+        steer, acc = u[..., 0], u[..., 1]
+        big_l = self.lf + self.lr
+        kin = self._kinematic(x)
+        psiddot, betadot = self._dynamic_yaw_slip(x, acc)
+        heading = torch.where(kin, psi, psi + beta)
+        tan = torch.tan(delta)
+        return torch.stack([
+            v * torch.cos(heading), v * torch.sin(heading), steer, acc,
+            torch.where(kin, v / big_l * tan, psidot),
+            torch.where(kin, v / (big_l * torch.cos(delta) ** 2) * steer + tan / big_l * acc, psiddot),
+            torch.where(kin, torch.zeros_like(v), betadot)], -1)
+
     def boundary(self, x: torch.Tensor) -> torch.Tensor:
         return self.track.distance(x[..., :2])
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -174,9 +175,12 @@ class Track:
         x0, y0 = self.origin
         return x0, x0 + width * self.resolution, y0, y0 + height * self.resolution
 
-    @property
+    @cached_property
     def extent(self) -> tuple[float, float, float, float]:
-        """The corridor's bounding box (xmin, xmax, ymin, ymax) in world metres, at its pixels' outer edges."""
+        """The corridor's bounding box (xmin, xmax, ymin, ymax) in world metres, at its pixels' outer edges.
+
+        Computed once: the system's box reads it on every clip to the box (a 4.5 ms scan of the map each time).
+        """
         rows, cols = np.nonzero(self.corridor)
         x0, y0, res = *self.origin, self.resolution
         i0, i1, j0, j1 = int(cols.min()), int(cols.max()) + 1, int(rows.min()), int(rows.max()) + 1

@@ -54,6 +54,24 @@ def test_dynamics_follow_the_published_equations_in_both_modes(car):
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
 
 
+def test_the_closed_form_dynamics_equal_f0_plus_g_u(car):
+    """The rollouts' closed form (one yaw / slip evaluation) against the control-affine f0 + G u it replaces, in
+    float64 to 1e-10 and in float32 no farther from the float64 value than f0 + G u itself is."""
+    from systems.base import ControlAffineSystem
+
+    x = _states(car, 4000, 5)
+    x[:400, 3] = torch.linspace(0.1, 0.499, 400, dtype=torch.float64)  # kinematic rows
+    lo, hi = car.control_box(x)
+    u = lo + torch.rand(lo.shape, generator=torch.Generator().manual_seed(6), dtype=torch.float64) * (hi - lo)
+    plain = ControlAffineSystem.dynamics(car, x, u)
+    scale = plain.abs() + 1
+    assert float(((car.dynamics(x, u) - plain).abs() / scale).max()) < 1e-10
+    x32, u32 = x.float(), u.float()
+    fast = ((car.dynamics(x32, u32).double() - plain).abs() / scale).amax(0)
+    generic = ((ControlAffineSystem.dynamics(car, x32, u32).double() - plain).abs() / scale).amax(0)
+    assert bool((fast <= 1.5 * generic + 1e-7).all()), (fast.tolist(), generic.tolist())
+
+
 def test_the_mode_switch_at_half_a_metre_per_second(car):
     """Below 0.5 m/s the kinematic model, above it the dynamic one; the equations they share are continuous
     across the switch, the yaw-rate and slip equations jump there as in the published model."""
