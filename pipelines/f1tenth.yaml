@@ -66,4 +66,4 @@ profiles:
     finetune: {steps: 10, num_states: 40, batch_size: 20, dt: 0.02}
     verify: {epsilon: 0.05, beta: 1.0e-3, dt: 0.02, rounds: 2, volume_samples: 20000, candidate_batch: 5000,
              max_candidates: 200000, conformal_samples: 2000, conformal_levels: 20}
-    filter: {episodes: 4, horizon: 2.0, dt: 0.02, latency_samples: 10}  # every filter, in seconds
+    filter: {episodes: 4, horizon: 2.0, dt: 0.02, latency_samples: 10, certify_samples: 40}  # every filter, seconds

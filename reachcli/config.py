@@ -229,6 +229,11 @@ class FilterConfig:
     lookahead_steps: PosInt = 10  # the lookahead's horizon, in steps of filter.dt
     lookahead_samples: Annotated[int, Range(ge=2)] = 32  # held controls it scores: nominal, safe, perturbations
     lookahead_noise: Annotated[float, Range(ge=0)] = 0.3  # their Gaussian spread, in half-widths of the box
+    lookahead_dt: PosFloat | None = None  # the lookahead's own step; None: filter.dt
+    lookahead_integrator: Integrator | None = None  # its model of the car; None: filter.integrator
+    certify_samples: Annotated[int, Range(ge=0)] = 2000  # closed loops from the start set per certified filter; 0: off
+    certify: list[Literal["none", "switch", "blend", "lookahead", "mpc"]] = field(
+        default_factory=lambda: ["none", "switch", "blend", "lookahead"])  # mpc: 2,000 online MPC loops (slow)
 
 
 def digest_of(data: dict, sections: tuple[str, ...] | None = None) -> str:

@@ -145,12 +145,16 @@ def summary(folder: str | Path) -> str:
 
 def format_filter(report: dict) -> str:
     """The printed table of a filter report: one row per filter."""
-    rows = [("filter", "collisions", "mean distance", "interventions", "latency median / p99")]
+    rows = [("filter", "collisions", "mean distance", "interventions", "latency median / p99",
+             "certified: collisions within T / episode, eps")]
     for name, f in report["filters"].items():
         lat = (f"{f['latency_ms_median']:.2f} / {f['latency_ms_p99']:.2f} ms"
                if f.get("latency_ms_median") is not None else "-")
+        c = f.get("certified")
+        cert = (f"{c['violations']['T']} / {c['violations']['episode']} of {c['samples']:,}, eps "
+                f"{c['epsilon_T']:.3g} / {c['epsilon_episode']:.3g}" if c else "-")
         rows.append((name, f"{f['collisions']} / {f['episodes']} ({100 * f['collision_rate']:.0f}%)",
-                     f"{f['mean_distance_m']:.1f} m", f"{100 * f['intervention_rate']:.1f}%", lat))
+                     f"{f['mean_distance_m']:.1f} m", f"{100 * f['intervention_rate']:.1f}%", lat, cert))
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  " + "  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows)
 

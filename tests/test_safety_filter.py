@@ -324,8 +324,8 @@ def test_the_stage_writes_a_strict_json_report_and_a_plot(tmp_path):
     ck = write_exact_checkpoint(tmp_path / "v.h5")
     write_json(tmp_path / "verify.json", {"verified_set": "level", "delta": 0.25, "method": "scenario",
                                           "system": "wall_racer", "guarantee_holds": True})
-    cfg = load_config(None, None, ["verify.integrator=rk4", "mpc.dt=0.1", "mpc.samples=32"],
-                      system="test_safety_filter:WallRacer")
+    cfg = load_config(None, None, ["verify.integrator=rk4", "mpc.dt=0.1", "mpc.samples=32",
+                                   "filter.certify_samples=30"], system="test_safety_filter:WallRacer")
     out = tmp_path / "filter" / "filter.json"
     report = stage.run_filter(cfg, ck, out, episodes=4, horizon_s=2.0, dt=0.02, log=lambda m: None,
                               verify_json=tmp_path / "verify.json", threshold=0.1, latency_samples=10)
@@ -343,6 +343,18 @@ def test_the_stage_writes_a_strict_json_report_and_a_plot(tmp_path):
             assert key in r, (name, key)
         assert len(r["distances"]) == 4 and r["latency_calls"] == 10
         assert r["latency_ms_p99"] >= r["latency_ms_median"] > 0
+    assert on_disk["certify_start_set"] == "verified"
+    for name in ("none", "switch", "blend", "lookahead"):  # the default filter.certify: every learned-value filter
+        c = on_disk["filters"][name]["certified"]
+        assert c["samples"] == 30 and c["beta"] == cfg.verify.beta and c["horizon_episode_s"] == pytest.approx(2.0)
+        assert c["violations"]["T"] <= c["violations"]["episode"]
+    assert on_disk["filters"]["blend"]["certified"]["violations"]["episode"] == 0
+    assert on_disk["filters"]["mpc"]["certified"] is None
+    from reachcli.report import format_filter
+
+    blend_row = next(r for r in format_filter(report).splitlines() if r.split()[0] == "blend")
+    eps = on_disk["filters"]["blend"]["certified"]["epsilon_T"]
+    assert "0 / 0 of 30" in blend_row and f"{eps:.3g}" in blend_row
     assert on_disk["filters"]["none"]["intervention_rate"] == 0.0
     assert on_disk["filters"]["blend"]["collisions"] == 0
     assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
@@ -463,3 +475,26 @@ def test_the_lookahead_keeps_the_double_integrator_off_its_wall():
     rate = float(ep.intervened.sum() / ep.driven.sum())
     assert 0.2 < rate < 1.0, rate
     assert float(ep.value.min()) > 0.0  # V(x, 0) stays positive along every episode
+
+
+def test_the_filtered_loop_is_certified_with_the_scenario_bound():
+    """Each filter's own closed loop, from states in its start set: the nominal (u = -1) collides where the
+    analytic time to the wall x2 + sqrt(x2^2 + 2 x1) falls within T = 3 s (and always within the episode);
+    switch, blend and the lookahead never, so their eps is the scenario bound's k = 0 value 1 - beta^(1/n)."""
+    s, vf, x0 = wall_starts(64, seed=3)
+    hit_at = x0[:, 1] + torch.sqrt(x0[:, 1] ** 2 + 2 * x0[:, 0])
+    assert float((hit_at - 3.0).abs().min()) > 0.02  # no start within a step of the T boundary
+    beta = 1e-6
+    look = {"steps": 10, "samples": 8}
+    for name in ("none", "switch", "blend", "lookahead"):
+        filt = stage.make_filter(name, s, vf, 1.0, 0.1, generator=torch.Generator().manual_seed(0), dt=0.01,
+                                 lookahead=look)
+        c = stage.certify(s, vf, s.nominal_controller(), filt, x0, 0.01, 600, 3.0, beta, "rk4")
+        assert c["samples"] == 64 and c["beta"] == beta and c["horizon_T_s"] == pytest.approx(3.0)
+        if name == "none":
+            assert c["violations"] == {"T": int((hit_at <= 3.0).sum()), "episode": 64}
+            assert 0 < c["violations"]["T"] < 64
+            assert c["epsilon_episode"] == 1.0 and c["epsilon_T"] > c["violations"]["T"] / 64
+        else:
+            assert c["violations"] == {"T": 0, "episode": 0}, name
+            assert c["epsilon_T"] == c["epsilon_episode"] == pytest.approx(1 - beta ** (1 / 64), rel=1e-9)

@@ -27,6 +27,7 @@ from reachcli.rollout import clip_to_box, step
 from reachcli.safety_filter import MPCFilter, SafetyFilter
 from reachcli.stages.common import build_system, resolve_device
 from reachcli.stages.evaluate import read_report, same_system
+from reachcli.verify import epsilon_bound
 from systems.base import System
 
 FILTERS = ("none", "switch", "blend", "lookahead", "mpc")
@@ -51,7 +52,7 @@ def make_filter(name: str, system: System, vf, gamma: float = 1.0, threshold: fl
                 mpc_iterations: int = MPC_ITERATIONS, dt: float | None = None, lookahead: dict | None = None):
     """A filter by name: a :class:`SafetyFilter` kind, or ``mpc`` (needs ``mpc_cfg`` and ``generator``; ``dt``,
     the time between its calls, advances its warm start). ``lookahead``: the lookahead's ``steps``, ``samples``,
-    ``noise`` and ``method`` (its step is ``dt``)."""
+    ``noise``, ``method`` and ``dt`` (None or absent: the filter's ``dt``)."""
     if name == "mpc":
         if mpc_cfg is None or generator is None:
             raise ValueError("the mpc filter needs an MPC config and a generator")
@@ -59,8 +60,10 @@ def make_filter(name: str, system: System, vf, gamma: float = 1.0, threshold: fl
     if name == "lookahead":  # its own stream, derived without drawing from the one the mpc filter uses
         own = None if generator is None else torch.Generator(device=generator.device).manual_seed(
             rng.stream_seed(generator.initial_seed(), 7))
-        return SafetyFilter(vf, system, gamma, name, threshold, dt=float(dt if dt is not None else 0.01),
-                            generator=own, **(lookahead or {}))
+        look = dict(lookahead or {})
+        own_dt = look.pop("dt", None)
+        step_dt = own_dt if own_dt is not None else (dt if dt is not None else 0.01)
+        return SafetyFilter(vf, system, gamma, name, threshold, dt=float(step_dt), generator=own, **look)
     return SafetyFilter(vf, system, gamma, name, threshold)
 
 
@@ -163,6 +166,23 @@ def start_states(system: System, vf, n: int, delta: float, generator: torch.Gene
         found.append(cand[ok])
         kept += int(ok.sum())
     return torch.cat(found)[:n], min(kept, n), drawn
+
+
+def certify(system: System, vf, nominal: Callable, filt, x0: torch.Tensor, dt: float, steps: int, horizon_t: float,
+            beta: float, method: str = "euler") -> dict:
+    """The filtered loop's own guarantee: the nominal through ``filt`` from each state of ``x0`` (drawn in the start
+    set) for ``steps`` steps; a violation is a collision (l <= 0 or a non-finite state), counted within the value's
+    horizon T and within the whole episode, each with its one-sided scenario bound eps at ``beta`` (the verify
+    stage's :func:`reachcli.verify.epsilon_bound`): with confidence 1 - beta, a start state drawn as these were
+    collides with probability at most eps."""
+    ep = run_episodes(system, vf, nominal, filt, x0, dt, steps, method, keep_every=steps)
+    n = int(x0.shape[0])
+    steps_t = min(steps, max(1, int(round(horizon_t / dt))))
+    k_t = int((ep.collided & (ep.driven <= steps_t)).sum())
+    k_ep = int(ep.collided.sum())
+    return {"samples": n, "violations": {"T": k_t, "episode": k_ep}, "beta": beta,
+            "epsilon_T": epsilon_bound(k_t, n, beta), "epsilon_episode": epsilon_bound(k_ep, n, beta),
+            "horizon_T_s": steps_t * dt, "horizon_episode_s": steps * dt}
 
 
 def read_certificate(verify_json, system: System) -> Certificate | None:
@@ -285,7 +305,7 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
 
             fc = config.filter
             look = {"steps": fc.lookahead_steps, "samples": fc.lookahead_samples, "noise": fc.lookahead_noise,
-                    "method": method}
+                    "method": fc.lookahead_integrator or method, "dt": fc.lookahead_dt}
             results = evaluate_filters(system, vf, nominal, x0, filters, dt, steps, gamma=gamma, threshold=level,
                                        method=method, mpc_cfg=config.mpc, generator=g, mpc_iterations=mpc_iterations,
                                        keep_every=max(1, steps // MAX_POINTS), on_step=on_step, lookahead=look)
@@ -296,6 +316,21 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
             pick = torch.randperm(pool.shape[0], generator=g, device=pool.device)[:latency_samples]
             filt = make_filter(name, system, vf, gamma, level, config.mpc, g, mpc_iterations, dt, look)
             lat[name] = latency(filt, nominal, pool[pick])
+        certified = {}
+        todo = [f for f in filters if f in fc.certify] if fc.certify_samples > 0 else []
+        if todo:
+            gc = rng.generator(device, rng.stream_seed(config.seed, 4001))
+            xc, kept, drawn = start_states(system, vf, fc.certify_samples, start_level, gc, device)
+            log(f"filter: certifying {todo} from {kept:,} start states in the {start_set} set "
+                f"({drawn:,} drawn), over T = {float(system.horizon):g} s and the episode's {horizon_s:g} s")
+            for name in todo:
+                filt = make_filter(name, system, vf, gamma, level, config.mpc, gc, mpc_iterations, dt, look)
+                certified[name] = certify(system, vf, nominal, filt, xc, dt, steps, float(system.horizon),
+                                          config.verify.beta, method)
+                c = certified[name]
+                log(f"  {name:>9}: {c['violations']['T']} / {c['violations']['episode']} of {kept:,} collide "
+                    f"within T / the episode: eps {c['epsilon_T']:.3g} / {c['epsilon_episode']:.3g} at beta "
+                    f"{c['beta']:g}")
     report = {
         "system": system.name,
         "model": str(checkpoint),
@@ -316,11 +351,14 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
         "verify_json": str(verify_json) if verify_json is not None else None,
         "seed": config.seed,
         "config_digest": config.digest(),
+        "lookahead": {**look, "dt": look["dt"] if look["dt"] is not None else dt},
         "mpc": {"samples": config.mpc.samples, "iterations": mpc_iterations, "dt": config.mpc.dt,
                 "horizon_steps": max(1, int(math.ceil(float(system.horizon) / config.mpc.dt - 1e-6))),
                 "rule": "first control of the best sequence where its cost min_k l(x_k) < threshold, else nominal"},
         **runtime(),
-        "filters": {name: _summary(ep, lat[name]) for name, ep in results.items()},
+        "certify_start_set": start_set if certified else None,
+        "filters": {name: {**_summary(ep, lat[name]), "certified": certified.get(name)}
+                    for name, ep in results.items()},
         "plot": str(png),
         "seconds": time.perf_counter() - start,
     }
