@@ -155,8 +155,10 @@ class SafetyFilter:
 
 
     def candidates(self, t: torch.Tensor, x: torch.Tensor, xc: torch.Tensor, u0: torch.Tensor) -> torch.Tensor:
-        """``[K, B, m]`` held controls: the nominal, the learned safe control, then perturbations of the two in turn
-        (Gaussian, ``noise`` x the box's half-width), clamped to the state's box."""
+        """``[K, B, m]`` first controls: the nominal, the learned safe control, then perturbations of the two in turn
+        (Gaussian, ``noise`` x the box's half-width), clamped to the state's box. :meth:`scores` holds each for the
+        lookahead, except the safe control's row, which follows the value's policy step by step (with an exact
+        value it then scores V(x, t) itself, by the dynamic programming principle)."""
         s, k = self.system, self.samples
         u_safe = s.clamp_control(x, self.vf.safe_control(t, xc).to(x.dtype))
         if k == 2:
@@ -170,16 +172,20 @@ class SafetyFilter:
         return torch.cat([u0[None], u_safe[None], torch.maximum(torch.minimum(moved, hi), lo)])
 
     def scores(self, t: torch.Tensor, x: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
-        """``[K, B]``: J = min(min_{k <= h} l(x_k), V(x_h, t)) of each held candidate (-inf where not finite)."""
+        """``[K, B]``: J = min(min_{k <= h} l(x_k), V(x_h, t + h)) of each candidate (-inf where not finite)."""
         s = self.system
         k, b, m = cand.shape
         xs = x.unsqueeze(0).expand(k, b, x.shape[-1]).reshape(k * b, -1)
         us = cand.reshape(k * b, m)
         cost = s.boundary(xs)
-        for _ in range(self.steps):
+        for i in range(self.steps):
+            if i > 0:  # row 1 follows the value's policy (re-evaluated each step), not its first control held
+                tp = (t.to(xs.dtype) + i * self.dt).clamp(max=float(s.horizon))
+                us = us.clone()
+                us[b:2 * b] = self.vf.safe_control(tp, clip_to_box(s, xs[b:2 * b])).to(us.dtype)
             xs = step(s, xs, s.clamp_control(xs, us), self.dt, self.method)
             cost = torch.minimum(cost, s.boundary(xs))
-        tt = t.repeat(k).to(xs.dtype)
+        tt = (t.to(xs.dtype) + self.steps * self.dt).clamp(max=float(s.horizon)).repeat(k)  # V(x_h, t + h): the DPP
         j = torch.minimum(cost, self.vf.value(tt, clip_to_box(s, xs)).to(cost.dtype))
         j = torch.where(torch.isfinite(j) & torch.isfinite(xs).all(-1), j, -math.inf)
         return j.reshape(k, b)

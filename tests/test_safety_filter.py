@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from toy_systems import DoubleIntegrator
+from toy_systems import DoubleIntegrator, drone2d_exact
 
 from reachcli.config import MPCConfig
 from reachcli.errors import ReachError
@@ -16,6 +16,7 @@ from reachcli.pursuit import PurePursuit
 from reachcli.safety_filter import MPCFilter, SafetyFilter, project
 from reachcli.stages import filter as stage
 from reachcli.valuefn import ValueFunction
+from systems import Drone2D
 from systems.base import ControlAffineSystem, System
 
 
@@ -498,3 +499,48 @@ def test_the_filtered_loop_is_certified_with_the_scenario_bound():
         else:
             assert c["violations"] == {"T": 0, "episode": 0}, name
             assert c["epsilon_T"] == c["epsilon_episode"] == pytest.approx(1 - beta ** (1 / 64), rel=1e-9)
+
+
+# ---- a second case, graded against its exact value: drone2d ---------------------------------------------
+class ExactDrone2D(ValueFunction):
+    """drone2d's exact value (tests/toy_systems.drone2d_exact) at time-to-go T - t; the gradient by central
+    differences (K, a parameter, is never differentiated: its column is 0)."""
+
+    def __init__(self, system, h: float = 1e-5):
+        self.system, self.device, self.attrs, self.h = system, torch.device("cpu"), {}, h
+
+    def value(self, t, x):
+        x = x.to(torch.float64)
+        tau = (float(self.system.horizon) - t.to(torch.float64)).clamp_min(0)
+        return drone2d_exact(x[:, 0], x[:, 1], x[:, 2], tau, iters=36)  # sigma to 2e-11 s
+
+    def gradient(self, t, x):
+        cols = []
+        for i in range(2):
+            e = torch.zeros_like(x, dtype=torch.float64)
+            e[:, i] = self.h
+            cols.append((self.value(t, x + e) - self.value(t, x - e)) / (2 * self.h))
+        return torch.stack([*cols, torch.zeros_like(cols[0])], -1).to(x.dtype)
+
+
+def test_the_filters_keep_drone2d_between_floor_and_ceiling_with_its_exact_value():
+    """Full thrust up (drone2d's nominal) leaves [0, 3] within T = 1.2 s from a third or more of the states the
+    exact value calls safe (V > 0.2); switch, blend and the lookahead, reading the exact value, keep every one of
+    them inside over T, as the exact value promises; blend's certificate counts 0 violations of 16."""
+    s = Drone2D()
+    vf = ExactDrone2D(s)
+    x0, kept, _ = stage.start_states(s, vf, 16, 0.2, torch.Generator().manual_seed(4), "cpu")
+    assert kept == 16 and bool((vf.value(torch.zeros(16), x0) > 0.2).all())
+    nominal = s.nominal_controller()
+    look = {"steps": 10, "samples": 8}  # the defaults' h = 0.1 s at the filter's dt
+    res = stage.evaluate_filters(s, vf, nominal, x0, ("none", "switch", "blend", "lookahead"), 0.01, 120,
+                                 threshold=0.05, method="rk4", generator=torch.Generator().manual_seed(0),
+                                 lookahead=look)
+    assert float(res["none"].collided.double().mean()) >= 1 / 3  # the nominal fails from many
+    for name in ("switch", "blend", "lookahead"):
+        ep = res[name]
+        assert not bool(ep.collided.any()), name
+        assert bool((ep.path[..., 0] > 0).all() & (ep.path[..., 0] < 3).all()), name
+    filt = stage.make_filter("blend", s, vf, 1.0, 0.05)
+    c = stage.certify(s, vf, nominal, filt, x0, 0.01, 120, 1.2, 1e-3, "rk4")
+    assert c["violations"] == {"T": 0, "episode": 0} and c["epsilon_T"] == pytest.approx(1 - 1e-3 ** (1 / 16))

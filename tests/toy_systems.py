@@ -113,7 +113,7 @@ class Blowup(ControlAffineSystem):
 
 
 # ---- known answers for the drone2d and a re-integration of stored controls (test helpers) ---------------
-def drone2d_exact(z, vz, k, tau=1.2, g: float = 9.8) -> torch.Tensor:
+def drone2d_exact(z, vz, k, tau=1.2, g: float = 9.8, iters: int = 80) -> torch.Tensor:
     """The exact drone2d value V = max_u min_{s <= tau} l(x(s)), tau = T - t, everywhere in closed form (up to a
     bisection for one switch time).
 
@@ -145,7 +145,7 @@ def drone2d_exact(z, vz, k, tau=1.2, g: float = 9.8) -> torch.Tensor:
     zmin = torch.where(free, torch.minimum(z, path(-g, tau)), torch.where(vz <= 0, path(up, s_low), z))
     zmax = torch.where(free, path(-g, s_apex), torch.where(vz <= 0, z, path(-(k + g), s_top)))
     simple = torch.minimum(zmin, 3.0 - zmax)
-    sigma = drone2d_switch(z, vz, k, tau, g)
+    sigma = drone2d_switch(z, vz, k, tau, g, iters)  # iters: the bisection's (80: to float64's precision)
     low, top = _down_then_up(z, vz, k, tau, sigma, g)
     switched = torch.minimum(torch.minimum(z, low), 3.0 - top)
     return torch.where(free | (vz <= 0) | (k >= g), simple, switched)
