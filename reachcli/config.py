@@ -231,6 +231,7 @@ class FilterConfig:
     lookahead_noise: Annotated[float, Range(ge=0)] = 0.3  # their Gaussian spread, in half-widths of the box
     lookahead_dt: PosFloat | None = None  # the lookahead's own step; None: filter.dt
     lookahead_integrator: Integrator | None = None  # its model of the car; None: filter.integrator
+    lookahead_policy: bool = True  # the safe control's row follows grad V's policy step by step (a gradient per step)
     certify_samples: Annotated[int, Range(ge=0)] = 2000  # closed loops from the start set per certified filter; 0: off
     certify: list[Literal["none", "switch", "blend", "lookahead", "mpc"]] = field(
         default_factory=lambda: ["none", "switch", "blend", "lookahead"])  # mpc: 2,000 online MPC loops (slow)

@@ -97,7 +97,8 @@ class SafetyFilter:
 
     def __init__(self, value_function, system: System, gamma: float = 1.0, kind: str = "blend",
                  threshold: float = 0.0, *, steps: int = 10, samples: int = 32, dt: float = 0.01,
-                 noise: float = 0.3, method: str = "rk4", generator: torch.Generator | None = None) -> None:
+                 noise: float = 0.3, method: str = "rk4", generator: torch.Generator | None = None,
+                 policy: bool = True) -> None:
         if kind not in KINDS:
             raise ValueError(f"unknown safety filter {kind!r} (expected one of {KINDS})")
         if system.mode != "avoid":
@@ -111,6 +112,7 @@ class SafetyFilter:
         self.gamma, self.threshold = float(gamma), float(threshold)
         self.steps, self.samples, self.dt, self.noise, self.method = int(steps), int(samples), float(dt), noise, method
         self.generator = generator
+        self.policy = bool(policy)  # the safe control's row follows the value's policy (else it is held too)
         self.last_intervened: torch.Tensor | None = None
         self.last_value: torch.Tensor | None = None
 
@@ -179,7 +181,7 @@ class SafetyFilter:
         us = cand.reshape(k * b, m)
         cost = s.boundary(xs)
         for i in range(self.steps):
-            if i > 0:  # row 1 follows the value's policy (re-evaluated each step), not its first control held
+            if i > 0 and self.policy:  # row 1 follows the value's policy (re-evaluated each step), not held
                 tp = (t.to(xs.dtype) + i * self.dt).clamp(max=float(s.horizon))
                 us = us.clone()
                 us[b:2 * b] = self.vf.safe_control(tp, clip_to_box(s, xs[b:2 * b])).to(us.dtype)

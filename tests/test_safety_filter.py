@@ -442,24 +442,37 @@ def test_blend_falls_back_to_the_safe_control_where_the_gradient_is_flat():
 
 # ---- the lookahead filter (F1TENTH issue, item 1) --------------------------------------------------------
 def test_the_lookahead_scores_by_the_dynamic_programming_principle():
-    """J of a held control = min(min_k l(x_k), V(x_h, t)), recomputed here step by step with the exact value."""
+    """J = min(min_k l(x_k), V(x_h, t + h)), recomputed here step by step with the exact value: each candidate held,
+    except the safe control's row, which follows the value's policy (held too with ``policy=False``). At T = 1 s,
+    V(x_h, t + h) and V(x_h, t) differ where the car is fast (x2 < -0.65)."""
     from reachcli.rollout import step
 
-    s = WallRacer()
-    vf = ExactDI(s)
-    f = SafetyFilter(vf, s, kind="lookahead", threshold=0.1, steps=7, samples=6, dt=0.05, method="rk4")
-    x = torch.tensor([[0.6, -1.2], [1.5, 0.3]], dtype=torch.float64)
-    t = torch.zeros(2, dtype=torch.float64)
-    cand = f.candidates(t, x, x, torch.tensor([[-1.0], [0.2]], dtype=torch.float64))
-    assert cand.shape == (6, 2, 1) and bool((cand.abs() <= 1).all())
-    assert cand[0, :, 0].tolist() == [-1.0, 0.2] and cand[1, :, 0].tolist() == [1.0, 1.0]  # nominal, then safe
-    j = f.scores(t, x, cand)
-    for k in range(6):
-        xs, low = x.clone(), s.boundary(x)
-        for _ in range(7):
-            xs = step(s, xs, cand[k], 0.05, "rk4")
-            low = torch.minimum(low, s.boundary(xs))
-        torch.testing.assert_close(j[k], torch.minimum(low, vf.value(t, xs)))
+    class Steering(ExactDI):  # a safe control that changes along the way, so following and holding differ
+        def safe_control(self, t, x):
+            return (-x[:, 1:2]).clamp(-1, 1)
+
+    s = WallRacer(horizon=1.0)
+    vf = Steering(s)
+    x = torch.tensor([[0.6, -1.2], [1.5, 0.3], [1.9, -1.5]], dtype=torch.float64)
+    t = torch.zeros(3, dtype=torch.float64)
+    h = 7 * 0.05
+    end = torch.full((3,), h, dtype=torch.float64)
+    assert float((vf.value(end, x) - vf.value(t, x)).abs().max()) > 0.01
+    for policy in (True, False):
+        f = SafetyFilter(vf, s, kind="lookahead", threshold=0.1, steps=7, samples=6, dt=0.05, method="rk4",
+                         policy=policy)
+        cand = f.candidates(t, x, x, torch.tensor([[-1.0], [0.2], [0.0]], dtype=torch.float64))
+        assert cand.shape == (6, 3, 1) and bool((cand.abs() <= 1).all())
+        assert cand[0, :, 0].tolist() == [-1.0, 0.2, 0.0] and cand[1, :, 0].tolist() == [1.0, -0.3, 1.0]
+        j = f.scores(t, x, cand)
+        for k in range(6):
+            xs, low, u = x.clone(), s.boundary(x), cand[k]
+            for i in range(7):
+                if k == 1 and policy and i > 0:
+                    u = vf.safe_control(t + i * 0.05, xs)
+                xs = step(s, xs, u, 0.05, "rk4")
+                low = torch.minimum(low, s.boundary(xs))
+            torch.testing.assert_close(j[k], torch.minimum(low, vf.value(end, xs)))
 
 
 def test_the_lookahead_keeps_the_double_integrator_off_its_wall():
