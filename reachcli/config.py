@@ -232,6 +232,7 @@ class FilterConfig:
     lookahead_dt: PosFloat | None = None  # the lookahead's own step; None: filter.dt
     lookahead_integrator: Integrator | None = None  # its model of the car; None: filter.integrator
     lookahead_policy: bool = True  # the safe control's row follows grad V's policy step by step (a gradient per step)
+    lookahead_lattice: bool = True  # the control box's {low, centre, high}^m among the candidates (where they fit)
     certify_samples: Annotated[int, Range(ge=0)] = 2000  # closed loops from the start set per certified filter; 0: off
     certify: list[Literal["none", "switch", "blend", "lookahead", "mpc"]] = field(
         default_factory=lambda: ["none", "switch", "blend", "lookahead"])  # mpc: 2,000 online MPC loops (slow)

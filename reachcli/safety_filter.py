@@ -98,7 +98,7 @@ class SafetyFilter:
     def __init__(self, value_function, system: System, gamma: float = 1.0, kind: str = "blend",
                  threshold: float = 0.0, *, steps: int = 10, samples: int = 32, dt: float = 0.01,
                  noise: float = 0.3, method: str = "rk4", generator: torch.Generator | None = None,
-                 policy: bool = True) -> None:
+                 policy: bool = True, lattice: bool = True) -> None:
         if kind not in KINDS:
             raise ValueError(f"unknown safety filter {kind!r} (expected one of {KINDS})")
         if system.mode != "avoid":
@@ -113,6 +113,7 @@ class SafetyFilter:
         self.steps, self.samples, self.dt, self.noise, self.method = int(steps), int(samples), float(dt), noise, method
         self.generator = generator
         self.policy = bool(policy)  # the safe control's row follows the value's policy (else it is held too)
+        self.lattice = bool(lattice)  # the box's {low, centre, high}^m among the candidates
         self.last_intervened: torch.Tensor | None = None
         self.last_value: torch.Tensor | None = None
 
@@ -157,10 +158,12 @@ class SafetyFilter:
 
 
     def candidates(self, t: torch.Tensor, x: torch.Tensor, xc: torch.Tensor, u0: torch.Tensor) -> torch.Tensor:
-        """``[K, B, m]`` first controls: the nominal, the learned safe control, then perturbations of the two in turn
-        (Gaussian, ``noise`` x the box's half-width), clamped to the state's box. :meth:`scores` holds each for the
-        lookahead, except the safe control's row, which follows the value's policy step by step (with an exact
-        value it then scores V(x, t) itself, by the dynamic programming principle)."""
+        """``[K, B, m]`` first controls: the nominal, the learned safe control, the box's lattice {low, centre,
+        high}^m (with ``lattice`` and room for its 3^m points: the extreme manoeuvres, e.g. full braking while
+        steering hard), then perturbations of the nominal and the safe control in turn (Gaussian, ``noise`` x the
+        box's half-width), clamped to the state's box. :meth:`scores` holds each for the lookahead, except the safe
+        control's row, which follows the value's policy step by step (with an exact value it then scores V(x, t)
+        itself, by the dynamic programming principle)."""
         s, k = self.system, self.samples
         u_safe = s.clamp_control(x, self.vf.safe_control(t, xc).to(x.dtype))
         if k == 2:
@@ -168,10 +171,18 @@ class SafetyFilter:
         if self.generator is None or self.generator.device != x.device:
             self.generator = torch.Generator(device=x.device).manual_seed(0)
         lo, hi = s.control_box(x)
-        centre = torch.stack([u0, u_safe]).repeat((k - 2 + 1) // 2, 1, 1)[:k - 2]
-        eps = torch.randn(centre.shape, generator=self.generator, dtype=x.dtype, device=x.device)
-        moved = centre + eps * (self.noise * 0.5 * (hi - lo)).to(x.dtype)
-        return torch.cat([u0[None], u_safe[None], torch.maximum(torch.minimum(moved, hi), lo)])
+        fixed = [u0[None], u_safe[None]]
+        m = u0.shape[-1]
+        if self.lattice and k - 2 >= 3**m:
+            w = torch.cartesian_prod(*[torch.tensor([0.0, 0.5, 1.0], dtype=x.dtype, device=x.device)] * m)
+            fixed.append(lo + w.reshape(3**m, 1, m) * (hi - lo))  # [3^m, B, m]
+        rest = k - sum(f.shape[0] for f in fixed)
+        if rest > 0:
+            centre = torch.stack([u0, u_safe]).repeat((rest + 1) // 2, 1, 1)[:rest]
+            eps = torch.randn(centre.shape, generator=self.generator, dtype=x.dtype, device=x.device)
+            moved = centre + eps * (self.noise * 0.5 * (hi - lo)).to(x.dtype)
+            fixed.append(torch.maximum(torch.minimum(moved, hi), lo))
+        return torch.cat(fixed)
 
     def scores(self, t: torch.Tensor, x: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
         """``[K, B]``: J = min(min_{k <= h} l(x_k), V(x_h, t + h)) of each candidate (-inf where not finite)."""

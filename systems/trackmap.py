@@ -214,8 +214,9 @@ class Track:
         grid = self._grid(xy.device, xy.dtype)
         height, width = grid.shape
         x, y = xy[..., 0], xy[..., 1]
-        u = ((x - self.origin[0]) / self.resolution - 0.5).clamp(0, width - 1)
-        v = ((y - self.origin[1]) / self.resolution - 0.5).clamp(0, height - 1)
+        nan = torch.isnan(x) | torch.isnan(y)  # a diverged rollout: NaN out, not an out-of-range index
+        u = ((x - self.origin[0]) / self.resolution - 0.5).clamp(0, width - 1).masked_fill(nan, 0.0)
+        v = ((y - self.origin[1]) / self.resolution - 0.5).clamp(0, height - 1).masked_fill(nan, 0.0)
         i0 = u.detach().floor().clamp(max=width - 2).long()
         j0 = v.detach().floor().clamp(max=height - 2).long()
         fu, fv = u - i0, v - j0
@@ -228,7 +229,7 @@ class Track:
         squared = qx.clamp(min=0) ** 2 + qy.clamp(min=0) ** 2
         beyond = torch.where(squared > 0, squared.clamp(min=1e-30).sqrt(), torch.zeros_like(squared))
         box = -(beyond + torch.maximum(qx, qy).clamp(max=0))  # signed distance to the map's rectangle
-        return torch.minimum(value, box)
+        return torch.minimum(value, box).masked_fill(nan, math.nan)
 
     def __repr__(self) -> str:
         height, width = self.shape

@@ -464,6 +464,7 @@ def test_the_lookahead_scores_by_the_dynamic_programming_principle():
         cand = f.candidates(t, x, x, torch.tensor([[-1.0], [0.2], [0.0]], dtype=torch.float64))
         assert cand.shape == (6, 3, 1) and bool((cand.abs() <= 1).all())
         assert cand[0, :, 0].tolist() == [-1.0, 0.2, 0.0] and cand[1, :, 0].tolist() == [1.0, -0.3, 1.0]
+        assert cand[2:5, :, 0].tolist() == [[-1.0] * 3, [0.0] * 3, [1.0] * 3]  # the box's lattice, then noise
         j = f.scores(t, x, cand)
         for k in range(6):
             xs, low, u = x.clone(), s.boundary(x), cand[k]

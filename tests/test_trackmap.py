@@ -120,6 +120,10 @@ def test_off_the_map_is_failure_and_continuous(tmp_path, ring):
     assert (full.distance(xy) - box).abs().max() < 0.5 * 0.1  # bilinear across the medial axis: half a pixel
     edge = torch.tensor([[7.0 - 1e-4, 4.0], [7.0 + 1e-4, 4.0]])
     assert (full.distance(edge).abs() < 2e-4).all()
+    # a diverged rollout's NaN state reads NaN (it indexed the map out of range before), its neighbours unchanged
+    mixed = torch.tensor([[float("nan"), 4.0], [3.0, float("nan")], [3.0, 4.0]])
+    d = full.distance(mixed)
+    assert bool(d[:2].isnan().all()) and float(d[2]) == float(full.distance(mixed[2:])[0])
 
 
 def test_unknown_is_not_drivable_and_the_start_must_be_free(tmp_path):
