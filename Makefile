@@ -106,7 +106,7 @@ f1tenth: $(F1)/verify.json $(F1)/plots/training.png $(F1)/filter.json
 	@$(REACH) summary $(F1)
 
 artifacts/%/filter.json: artifacts/%/finetune.pt artifacts/%/verify.json $(CFG)/filter | $(STAMP)
-	$(REACH) filter $(RUN) --checkpoint $< --verify artifacts/$*/verify.json --out $@
+	$(REACH) filter $(RUN) --out $@  # filter.model picks the checkpoint (finetune: with its verify.json)
 
 clean-artifacts:
 	rm -rf artifacts/*/$(PROFILE)

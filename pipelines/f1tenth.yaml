@@ -23,6 +23,14 @@ finetune:
   steps: 10000
 filter:
   margin: 0.1             # the filters keep V above the verified delta (or 0) + this: 0 grazes the walls in discrete time
+  # the lookahead, measured against its alternatives on the cpu value (benchmarks/LOG.md, "the F1TENTH filter"):
+  # 0.5 s of held controls (16: the nominal, the safe control, the box's 9 corners / edges / centre, 5 perturbations)
+  # integrated by Euler at 0.1 s inside the filter (the car itself: RK4 at filter.dt)
+  lookahead_steps: 5
+  lookahead_dt: 0.1
+  lookahead_integrator: euler
+  lookahead_samples: 16
+  lookahead_policy: false # grad V's policy is the value's weak part here (LOG "Diagnosis"); a gradient per step
 verify:
   slices:
     # the paper's Fig. 5 state (spec 5.3: (., ., 0, 8, 0, 0, 0)), heading as the slice parameter
@@ -32,6 +40,8 @@ verify:
 profiles:
   paper: {}
   cpu:                    # a 2-core CPU, the filter evaluation included; benchmarks/LOG.md has the tuning
+    filter:
+      model: curriculum   # at this budget the finetune lowers V at racing poses below the MPC's cost (LOG "Diagnosis")
     mpc:
       num_states: 5000
       batch_size: 1000

@@ -275,8 +275,9 @@ def filter_cmd(
     chosen = filters.split(",") if filters is not None else None
     case = Case(system, config, profile, set_, seed, device, {"filter.episodes": episodes, "filter.filters": chosen})
     path = case.path("filter", out)
-    model = case.path("finetune", checkpoint)
-    if verify_json is None and checkpoint is None and case.path("verify").exists():
+    model = case.path(case.cfg.filter.model, checkpoint)
+    own_report = checkpoint is None and case.cfg.filter.model == "finetune"  # the pipeline's report is finetune.pt's
+    if verify_json is None and own_report and case.path("verify").exists():
         verify_json = case.path("verify")
     case.start("filter", path)
     fc = case.cfg.filter

@@ -233,6 +233,7 @@ class FilterConfig:
     lookahead_integrator: Integrator | None = None  # its model of the car; None: filter.integrator
     lookahead_policy: bool = True  # the safe control's row follows grad V's policy step by step (a gradient per step)
     lookahead_lattice: bool = True  # the control box's {low, centre, high}^m among the candidates (where they fit)
+    model: Literal["finetune", "curriculum"] = "finetune"  # the pipeline's checkpoint the filter reads by default
     certify_samples: Annotated[int, Range(ge=0)] = 2000  # closed loops from the start set per certified filter; 0: off
     certify: list[Literal["none", "switch", "blend", "lookahead", "mpc"]] = field(
         default_factory=lambda: ["none", "switch", "blend", "lookahead"])  # mpc: 2,000 online MPC loops (slow)

@@ -165,8 +165,10 @@ def plan(config: Config, case: str, config_path: Path | None, profile: str | Non
                          "--out", str(Path(out("plot")).parent)], ["finetune", "verify", *gt_job],
         [out("plot")])
     if case in FILTER_CASES:
-        add("filter", "filter", ["--checkpoint", out("finetune"), "--verify", out("verify"),
-                                 "--out", out("filter")], ["finetune", "verify"], [out("filter")])
+        model = config.filter.model  # finetune: with the pipeline's verify report, which is of that checkpoint
+        report = ["--verify", out("verify")] if model == "finetune" else []
+        add("filter", "filter", ["--checkpoint", out(model), *report, "--out", out("filter")],
+            ["finetune", "verify"], [out("filter")])
     return jobs
 
 

@@ -130,6 +130,17 @@ def test_the_per_case_tables_mirror_the_makefile(tmp_path):
         assert ("filter" in jobs) == (case == "f1tenth"), case
 
 
+def test_the_filter_job_reads_the_checkpoint_filter_model_names(tmp_path):
+    """F1TENTH's cpu profile filters with the curriculum's value, so its job passes curriculum.pt and no verify report
+    (the pipeline's is of finetune.pt); the smoke profile keeps finetune.pt with its report."""
+    path = ROOT / "pipelines" / "f1tenth.yaml"
+    for profile, model, report in (("cpu", "curriculum.pt", False), ("smoke", "finetune.pt", True)):
+        cfg = load_config(path, profile)
+        job = {j.name: j for j in slurm.plan(cfg, "f1tenth", path, profile, None, tmp_path, 1, "cpu")}["filter"]
+        ck = job.argv[job.argv.index("--checkpoint") + 1]
+        assert Path(ck).name == model and ("--verify" in job.argv) == report, (profile, job.argv)
+
+
 def test_scripts_gpu_requeue_and_the_array_task(tmp_path):
     _, jobs = smoke_plan(tmp_path / "dag", shards=2, device="cuda")
     texts = slurm.render(jobs, tmp_path / "dag", tmp_path, reach=["printf", "%s\\n"])
