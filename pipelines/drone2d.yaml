@@ -15,6 +15,8 @@ curriculum:
 verify:
   slices:
     K=12: {K: 12.0}
+filter:                   # `make artifacts/drone2d/cpu/filter.json`: full thrust up, filtered, over the value's T
+  horizon: 1.2            # V certifies 1.2 s: with K < g every drone reaches the ground some time after
 
 profiles:
   paper:
