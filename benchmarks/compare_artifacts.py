@@ -1,0 +1,140 @@
+"""Two artifact folders, file by file, bit for bit: the proof that a refactor changed no number.
+
+    .venv/bin/python benchmarks/compare_artifacts.py BEFORE_DIR AFTER_DIR
+
+Every file under BEFORE_DIR must exist under AFTER_DIR (and the reverse) and hold the same numbers: HDF5 datasets and
+attributes, torch checkpoints (tensors with ``torch.equal``, everything else by value), JSON reports and JSONL metrics
+(by value), anything else byte for byte (plots: PNG bytes, only reported, since matplotlib embeds nothing volatile but
+fonts may differ). Provenance that differs by construction is left out: wall times (``seconds``, ``*_per_s``,
+``latency*``), ``created``, ``commit``, ``trained_commit``, paths of the run folder. Exit 1 on any difference.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+VOLATILE = {"seconds", "created", "commit", "trained_commit", "rollouts_per_s", "steps_s", "states_per_s",
+            "latency_ms_median", "latency_ms_p99", "time_s", "wall_s", "package_version"}
+VOLATILE_SUFFIXES = ("_per_s", "_seconds")
+
+
+def volatile(key: str) -> bool:
+    return key in VOLATILE or key.endswith(VOLATILE_SUFFIXES) or key.startswith("latency")
+
+
+def clean(obj, roots: tuple[str, str]):
+    """A report without its volatile keys, its run folder written as ``<run>``."""
+    if isinstance(obj, dict):
+        return {k: clean(v, roots) for k, v in obj.items() if not volatile(str(k))}
+    if isinstance(obj, (list, tuple)):
+        return [clean(v, roots) for v in obj]
+    if isinstance(obj, str):
+        for r in roots:
+            obj = obj.replace(r, "<run>")
+        return obj
+    if isinstance(obj, torch.Tensor):
+        return ("tensor", str(obj.dtype), tuple(obj.shape), obj.detach().cpu().numpy().tobytes())
+    if isinstance(obj, np.ndarray):
+        return ("array", str(obj.dtype), obj.shape, obj.tobytes())
+    if isinstance(obj, float) and obj != obj:
+        return "nan"
+    return obj
+
+
+def h5_content(path: Path, roots) -> dict:
+    out = {}
+    with h5py.File(path, "r") as f:
+        def visit(name, item):
+            attrs = {k: clean(_plain(v), roots) for k, v in item.attrs.items() if not volatile(k)}
+            if isinstance(item, h5py.Dataset):
+                out[name] = (clean(item[()], roots) if item.shape != () else clean(_plain(item[()]), roots), attrs)
+            else:
+                out[name] = attrs
+        out["/"] = {k: clean(_plain(v), roots) for k, v in f.attrs.items() if not volatile(k)}
+        f.visititems(visit)
+    return out
+
+
+def _plain(v):
+    if isinstance(v, bytes):
+        v = v.decode()
+    if isinstance(v, str) and v[:1] in "{[":
+        try:
+            return json.loads(v)
+        except ValueError:
+            return v
+    if isinstance(v, np.ndarray):
+        return v
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def content(path: Path, roots):
+    suffix = path.suffix
+    if suffix == ".h5":
+        return h5_content(path, roots)
+    if suffix in (".pt", ".partial"):
+        return clean(torch.load(path, weights_only=True, map_location="cpu"), roots)
+    if suffix == ".json":
+        return clean(json.loads(path.read_text()), roots)
+    if suffix == ".jsonl":
+        return [clean(json.loads(line), roots) for line in path.read_text().splitlines() if line.strip()]
+    return path.read_bytes()
+
+
+def compare(before: Path, after: Path) -> list[str]:
+    """The differences, one line each (empty: the same)."""
+    roots = (str(before.resolve()), str(after.resolve()))
+    names_a = {p.relative_to(before) for p in before.rglob("*") if p.is_file()}
+    names_b = {p.relative_to(after) for p in after.rglob("*") if p.is_file()}
+    diffs = [f"only before: {n}" for n in sorted(names_a - names_b)]
+    diffs += [f"only after: {n}" for n in sorted(names_b - names_a)]
+    for name in sorted(names_a & names_b):
+        a, b = content(before / name, roots), content(after / name, roots)
+        if a != b:
+            if name.suffix == ".png":
+                print(f"note: {name}: the plot's bytes differ (not counted)")
+                continue
+            diffs.append(f"differs: {name}{_where(a, b)}")
+    return diffs
+
+
+def _where(a, b, path: str = "") -> str:
+    """The first key path where two decoded files differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b), key=str):
+            if a.get(k, "<missing>") != b.get(k, "<missing>"):
+                return _where(a.get(k, "<missing>"), b.get(k, "<missing>"), f"{path}/{k}")
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            if x != y:
+                return _where(x, y, f"{path}[{i}]")
+    return f" at {path or '/'}"
+
+
+def main() -> int:
+    if len(sys.argv) != 3:
+        print(__doc__.strip().splitlines()[2].strip(), file=sys.stderr)
+        return 2
+    before, after = Path(sys.argv[1]), Path(sys.argv[2])
+    for d in (before, after):
+        if not d.is_dir():
+            print(f"compare_artifacts: {d}: no such folder", file=sys.stderr)
+            return 2
+    diffs = compare(before, after)
+    for line in diffs:
+        print(line)
+    n = sum(1 for p in before.rglob("*") if p.is_file())
+    print(f"{n} files before; {'the same numbers' if not diffs else f'{len(diffs)} differences'}")
+    return 1 if diffs else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
