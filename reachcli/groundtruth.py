@@ -174,23 +174,23 @@ class AffineTerms:
 
     def hamiltonian(self, cols: list[torch.Tensor | None]) -> torch.Tensor:
         """ControlAffineSystem.hamiltonian from the costate's columns (None: a zero column)."""
-        hf = None
-        for i, f in self.f0:
-            if cols[i] is not None:
-                hf = cols[i] * f if hf is None else hf + cols[i] * f
+        hf = _sum(cols[i] * f for i, f in self.f0 if cols[i] is not None)
         hu = None
         for terms, lo, hi in zip(self.gains, self.lo, self.hi, strict=True):
-            g = None
-            for i, gij in terms:
-                if cols[i] is not None:
-                    g = cols[i] * gij if g is None else g + cols[i] * gij
+            g = _sum(cols[i] * gij for i, gij in terms if cols[i] is not None)
             if g is not None:
-                gu = g * torch.where(self.sign * g >= 0, hi, lo)
-                hu = gu if hu is None else hu + gu
-        parts = [h for h in (hf, hu) if h is not None]
-        if not parts:
-            return torch.zeros_like(next(c for c in cols if c is not None))
-        return parts[0] + parts[1] if len(parts) == 2 else parts[0]
+                hu = _sum([hu, g * torch.where(self.sign * g >= 0, hi, lo)])
+        h = _sum([hf, hu])
+        return h if h is not None else torch.zeros_like(next(c for c in cols if c is not None))
+
+
+def _sum(terms) -> torch.Tensor | None:
+    """The terms added left to right, the Nones skipped (None for none): the order the generic sums take."""
+    total = None
+    for term in terms:
+        if term is not None:
+            total = term if total is None else total + term
+    return total
 
 
 def affine_terms(system: System, states: torch.Tensor) -> AffineTerms | None:
@@ -226,8 +226,7 @@ def affine_rate(
     for i in active:
         left, right = upwind_derivatives(v, i, spacings[i], scheme, bool(periodic and periodic[i]))
         cols[i] = 0.5 * (left + right)
-        d = 0.5 * alpha_cols[i] * (right - left)
-        diss = d if diss is None else diss + d
+        diss = _sum([diss, 0.5 * alpha_cols[i] * (right - left)])
     if diss is None:
         return torch.zeros_like(v)
     return terms.hamiltonian(cols) + diss

@@ -189,12 +189,11 @@ class SafetyFilter:
         s = self.system
         k, b, m = cand.shape
         xs = x.unsqueeze(0).expand(k, b, x.shape[-1]).reshape(k * b, -1)
-        us = cand.reshape(k * b, m)
+        us = cand.reshape(k * b, m).clone() if self.policy else cand.reshape(k * b, m)
         cost = s.boundary(xs)
         for i in range(self.steps):
             if i > 0 and self.policy:  # row 1 follows the value's policy (re-evaluated each step), not held
                 tp = (t.to(xs.dtype) + i * self.dt).clamp(max=float(s.horizon))
-                us = us.clone()
                 us[b:2 * b] = self.vf.safe_control(tp, clip_to_box(s, xs[b:2 * b])).to(us.dtype)
             xs = step(s, xs, s.clamp_control(xs, us), self.dt, self.method)
             cost = torch.minimum(cost, s.boundary(xs))
