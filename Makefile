@@ -8,11 +8,11 @@ VENV := .venv
 REACH := $(VENV)/bin/reach
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-fast lint drone2d quadrotor f1tenth pubsub dubins3d clean-artifacts help FORCE
-.SECONDARY:
+.PHONY: install test test-fast lint clean-artifacts help
 
 help:
-	@echo "make install | test | test-fast | drone2d | drone2d-ablation | quadrotor | pubsub | dubins3d | f1tenth"
+	@echo "make install | test | test-fast | <case> | <case>-compare | <case>-ablation | artifacts/<case>/<folder>/<file>"
+	@echo "     cases: $(CASES)"
 	@echo "     (PROFILE=$(PROFILE) DEVICE=$(DEVICE) SEED=$(SEED))"
 
 install: $(STAMP)
@@ -34,79 +34,30 @@ test-fast: $(STAMP)  # everything but the end-to-end pipelines (marked slow)
 	$(VENV)/bin/pytest -n $(TEST_WORKERS) --dist worksteal -m "not slow"
 
 # ---- the case studies --------------------------------------------------------------------------
-# Pattern rules over artifacts/<case>/<profile>/: the case names its config (pipelines/<case>.yaml, or
-# CONFIG_<case>) and the profile is the folder's name, so `make artifacts/pubsub/smoke/boot.h5` works
-# whatever PROFILE says. A folder named <profile>-seed<N> runs that profile with --seed N (make drone2d
-# SEED=1). Each stage depends on its stamp <folder>/.config/<stage>, which `reach stamp` rewrites only
-# when the config sections that stage reads change (reachcli/pipeline.py): editing the verify section
-# reruns verify and plot, not gen-mpc and training. The venv is an order-only prerequisite.
-.SECONDEXPANSION:
-CASES := drone2d quadrotor pubsub dubins3d
-GT_CASES := drone2d pubsub dubins3d# cases with a ground truth (grid or decomposition); the quadrotor has none
-CONFIG_dubins3d := examples/dubins3d.yaml
-CONFIG_OF = $(or $(CONFIG_$(1)),pipelines/$(1).yaml)
-DIR = artifacts/$(1)/$(PROFILE)$(if $(SEED),-seed$(SEED))
-CASE = $(firstword $(subst /, ,$*))
-PD = $(word 2,$(subst /, ,$*))
-PROF = $(firstword $(subst -seed, ,$(PD)))
-RUN = --config $(call CONFIG_OF,$(CASE)) --profile $(PROF) --device $(DEVICE) \
-  $(if $(word 2,$(subst -seed, ,$(PD))),--seed $(word 2,$(subst -seed, ,$(PD))))
-CFG = artifacts/%/.config
-HAS_GT = $$(if $$(filter $$(firstword $$(subst /, ,$$*)),$(GT_CASES)),artifacts/$$*/groundtruth.h5)
-GT_ARG = $(if $(filter $(CASE),$(GT_CASES)),--ground-truth artifacts/$*/groundtruth.h5)
-PLOT_drone2d = --labels artifacts/$*/boot.h5 --x z --y vz --fix K=12
-PLOT_quadrotor = --x px --y py --slice all --rollouts 16
-PLOT_pubsub = --x x0 --y x1 --slice all
-PLOT_dubins3d = --x x --y y --slice all --rollouts 12
-PLOT_f1tenth = --x x --y y --slice all --rollouts 12
+# A case is a pipeline file, pipelines/<case>.yaml or examples/<case>.yaml, whose `case:` section says how it is
+# run and shown (reachcli/case.py); adding one adds its targets here. `reach run` walks the stage graph
+# (reachcli/graph.py) and remakes only what is stale: a stage whose config sections or input files changed.
+#   make <case>                    the pipeline into artifacts/<case>/<profile>[-seed<N>] (PROFILE=, SEED=, DEVICE=)
+#   make artifacts/<case>/<folder>/<file>  one file and what it needs (a folder <profile>-seed<N> runs --seed N)
+#   make <case>-compare, <case>-ablation   the paper's Tables II and III for a case
+CASES := $(sort $(basename $(notdir $(wildcard pipelines/*.yaml examples/*.yaml))))
+CONFIG_OF = $(firstword $(wildcard pipelines/$(1).yaml examples/$(1).yaml))
+RUN_OF = --config $(call CONFIG_OF,$(1)) --profile $(PROFILE) --device $(DEVICE) $(if $(SEED),--seed $(SEED))
 
-$(CASES): %: $$(call DIR,%)/verify.json $$(call DIR,%)/plots/training.png
-	@$(REACH) summary $(call DIR,$@)
-
+.PHONY: $(CASES) $(addsuffix -compare,$(CASES)) $(addsuffix -ablation,$(CASES)) FORCE
 FORCE:
 
-$(CFG)/gen-mpc $(CFG)/bootstrap $(CFG)/pretrain $(CFG)/curriculum $(CFG)/refine $(CFG)/finetune \
-$(CFG)/ground-truth $(CFG)/verify $(CFG)/plot $(CFG)/filter: FORCE | $(STAMP)
-	@$(REACH) stamp artifacts/$* $(RUN)
+$(CASES): | $(STAMP)
+	$(REACH) run $(call RUN_OF,$@)
 
-artifacts/%/mpc.h5: $(CFG)/gen-mpc | $(STAMP)
-	$(REACH) gen-mpc $(RUN) --out $@
+$(addsuffix -compare,$(CASES)): %-compare: | $(STAMP)  # Table II: make drone2d-compare
+	$(REACH) compare $(call RUN_OF,$*)
 
-artifacts/%/boot.h5: artifacts/%/mpc.h5 $(CFG)/bootstrap | $(STAMP)
-	$(REACH) bootstrap $(RUN) --input $< --out $@
+$(addsuffix -ablation,$(CASES)): %-ablation: | $(STAMP)  # Table III: make drone2d-ablation, quadrotor-ablation
+	$(REACH) ablation $(call RUN_OF,$*)
 
-artifacts/%/pretrain.pt: artifacts/%/boot.h5 $(CFG)/pretrain | $(STAMP)
-	$(REACH) pretrain $(RUN) --input $< --out $@
-
-artifacts/%/curriculum.pt: artifacts/%/pretrain.pt artifacts/%/boot.h5 $(CFG)/curriculum | $(STAMP)
-	$(REACH) curriculum $(RUN) --checkpoint $< --input artifacts/$*/boot.h5 --out $@
-
-artifacts/%/finetune.pt: artifacts/%/curriculum.pt $(CFG)/finetune | $(STAMP)
-	$(REACH) finetune $(RUN) --checkpoint $< --out $@
-
-artifacts/%/groundtruth.h5: $(CFG)/ground-truth | $(STAMP)
-	$(REACH) ground-truth $(RUN) --out $@
-
-artifacts/%/verify.json: artifacts/%/finetune.pt $(HAS_GT) $(CFG)/verify | $(STAMP)
-	$(REACH) verify $(RUN) --checkpoint $< $(GT_ARG) --out $@
-
-artifacts/%/plots/training.png: artifacts/%/verify.json $(CFG)/plot | $(STAMP)
-	$(REACH) plot $(RUN) --checkpoint artifacts/$*/finetune.pt --verify $< $(GT_ARG) \
-	  $(PLOT_$(CASE)) --out artifacts/$*/plots
-
-%-compare: $$(call DIR,%)/verify.json  # the paper's Table II for a case: make drone2d-compare
-	$(REACH) compare --config $(call CONFIG_OF,$*) --profile $(PROFILE) $(if $(SEED),--seed $(SEED))
-
-%-ablation: $$(call DIR,%)/boot.h5  # the paper's Table III for a case: make drone2d-ablation, quadrotor-ablation
-	$(REACH) ablation --config $(call CONFIG_OF,$*) --profile $(PROFILE) $(if $(SEED),--seed $(SEED))
-
-# ---- F1TENTH: the pipeline, then the learned value as a safety filter ----------------------------
-F1 = $(call DIR,f1tenth)
-f1tenth: $(F1)/verify.json $(F1)/plots/training.png $(F1)/filter.json
-	@$(REACH) summary $(F1)
-
-artifacts/%/filter.json: artifacts/%/finetune.pt artifacts/%/verify.json $(CFG)/filter | $(STAMP)
-	$(REACH) filter $(RUN) --out $@  # filter.model picks the checkpoint (finetune: with its verify.json)
+artifacts/%: FORCE | $(STAMP)
+	$(REACH) run --device $(DEVICE) artifacts/$*
 
 clean-artifacts:
 	rm -rf artifacts/*/$(PROFILE)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 VOLATILE = {"seconds", "created", "commit", "trained_commit", "rollouts_per_s", "steps_s", "states_per_s",
-            "latency_ms_median", "latency_ms_p99", "time_s", "wall_s", "package_version"}
+            "latency_ms_median", "latency_ms_p99", "time_s", "wall_s", "package_version", "this_run_s"}
 VOLATILE_SUFFIXES = ("_per_s", "_seconds")
 
 
@@ -76,6 +76,15 @@ def _plain(v):
     return v
 
 
+def markdown_without_times(text: str) -> list[list[str]]:
+    """A markdown table's rows without its wall-time columns (a header ending in " s", "seconds" or "time")."""
+    rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in text.splitlines() if line.strip()]
+    if not rows:
+        return rows
+    keep = [i for i, h in enumerate(rows[0]) if not (h.endswith(" s") or h.endswith("seconds") or h == "time")]
+    return [[r[i] for i in keep if i < len(r)] for r in rows]
+
+
 def content(path: Path, roots):
     suffix = path.suffix
     if suffix == ".h5":
@@ -84,16 +93,26 @@ def content(path: Path, roots):
         return clean(torch.load(path, weights_only=True, map_location="cpu"), roots)
     if suffix == ".json":
         return clean(json.loads(path.read_text()), roots)
+    if suffix == ".md":
+        return markdown_without_times(path.read_text())
     if suffix == ".jsonl":
         return [clean(json.loads(line), roots) for line in path.read_text().splitlines() if line.strip()]
     return path.read_bytes()
 
 
+MACHINERY = {".config", ".graph", "logs"}  # make's and the graph's stamps, job logs: how a run was driven, no number
+
+
+def files_of(root: Path) -> set[Path]:
+    """The artifact files under ``root`` (the stamps and logs of the machinery that ran them left out)."""
+    return {p.relative_to(root) for p in root.rglob("*")
+            if p.is_file() and not MACHINERY & set(p.relative_to(root).parts)}
+
+
 def compare(before: Path, after: Path) -> list[str]:
     """The differences, one line each (empty: the same)."""
     roots = (str(before.resolve()), str(after.resolve()))
-    names_a = {p.relative_to(before) for p in before.rglob("*") if p.is_file()}
-    names_b = {p.relative_to(after) for p in after.rglob("*") if p.is_file()}
+    names_a, names_b = files_of(before), files_of(after)
     diffs = [f"only before: {n}" for n in sorted(names_a - names_b)]
     diffs += [f"only after: {n}" for n in sorted(names_b - names_a)]
     for name in sorted(names_a & names_b):
@@ -131,7 +150,7 @@ def main() -> int:
     diffs = compare(before, after)
     for line in diffs:
         print(line)
-    n = sum(1 for p in before.rglob("*") if p.is_file())
+    n = len(files_of(before))
     print(f"{n} files before; {'the same numbers' if not diffs else f'{len(diffs)} differences'}")
     return 1 if diffs else 0
 

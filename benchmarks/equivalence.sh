@@ -2,24 +2,28 @@
 # A refactor changes no number: the smoke pipelines at a revision and at the working tree, artifact for artifact.
 #
 #   benchmarks/equivalence.sh --before REV [--cases "drone2d quadrotor pubsub dubins3d f1tenth"]
-#                             [--extra "drone2d-compare drone2d-ablation"] [--keep]
+#                             [--extra "drone2d-compare drone2d-ablation"] [--slurm "drone2d"] [--keep]
 #
 # Each side runs in a worktree of its own (the working tree's side is `git stash create`'s snapshot of the tracked
 # files, or HEAD when clean: untracked files are not in it), one thread, `make PROFILE=smoke` for every case (with
 # its ground truth where it has one, the plots and F1TENTH's filter) and the extra targets (the comparison and the
-# ablation); then benchmarks/compare_artifacts.py compares the two artifact folders bit for bit, leaving out wall
-# times, dates and commits. Exit 1 on any difference. The venv is this checkout's.
+# ablation), and `reach slurm --dry-run --shards 2` of the --slurm cases in a folder of its own (the DAG's jobs run
+# here: gen-mpc shards and their merge, curriculum segments and refine jobs); then benchmarks/compare_artifacts.py
+# compares the artifact folders bit for bit, leaving out wall times, dates, commits and the stamps of the machinery
+# that ran them. Exit 1 on any difference. The venv is this checkout's.
 set -euo pipefail
 
 before=""
 cases="drone2d quadrotor pubsub dubins3d f1tenth"
 extra="drone2d-compare drone2d-ablation"
+slurm="drone2d"
 keep=0
 while [ $# -gt 0 ]; do
   case "$1" in
     --before) before="$2"; shift 2 ;;
     --cases) cases="$2"; shift 2 ;;
     --extra) extra="$2"; shift 2 ;;
+    --slurm) slurm="$2"; shift 2 ;;
     --keep) keep=1; shift ;;
     *) echo "equivalence.sh: unknown argument $1 (see the header)" >&2; exit 2 ;;
   esac
@@ -51,5 +55,21 @@ for side in before after; do
   (cd "$work/$side" && PYTHONPATH="$work/$side" OMP_NUM_THREADS=1 REACH_NO_PROGRESS=1 \
     make -s -o .venv/.installed PROFILE=smoke $cases $extra > "$work/$side.log" 2>&1) \
     || { echo "equivalence.sh: the $side side failed; its log: $work/$side.log" >&2; keep=1; exit 1; }
+  mkdir -p "$work/$side-slurm"
+  ln -s "$work/$side/pipelines" "$work/$side/examples" "$work/$side-slurm/"
+  for case in $slurm; do
+    echo "== $side: reach slurm --dry-run --shards 2 for $case"
+    config=pipelines/$case.yaml
+    [ -f "$work/$side/$config" ] || config=examples/$case.yaml
+    (cd "$work/$side-slurm" && PYTHONPATH="$work/$side" OMP_NUM_THREADS=1 REACH_NO_PROGRESS=1 \
+      "$root/.venv/bin/reach" slurm --config "$config" --profile smoke --shards 2 --dry-run >> "$work/$side-slurm.log" 2>&1) \
+      || { echo "equivalence.sh: the $side side's slurm dry run failed; its log: $work/$side-slurm.log" >&2; keep=1; exit 1; }
+  done
 done
-.venv/bin/python benchmarks/compare_artifacts.py "$work/before/artifacts" "$work/after/artifacts"
+rc=0
+.venv/bin/python benchmarks/compare_artifacts.py "$work/before/artifacts" "$work/after/artifacts" || rc=1
+if [ -n "$slurm" ]; then
+  echo "== the slurm dry runs"
+  .venv/bin/python benchmarks/compare_artifacts.py "$work/before-slurm/artifacts" "$work/after-slurm/artifacts" || rc=1
+fi
+exit $rc

@@ -1,6 +1,16 @@
 # Parameterized vertical drone (paper Sec. IV-A): state (z, vz, K), avoid the ground and the ceiling, T = 1.2 s.
 # What differs from the defaults (reachcli/config.py, systems/drone2d.py); top level: the reference run.
 system: drone2d
+case:                     # how the case is run and shown (reachcli/case.py): not part of the config's digest
+  plot: {x: z, y: vz, fix: {K: 12}, labels: true}
+  paper:                  # the paper's Table II (recovered volume %, the CBF's learned volume) and Table III
+    compare:
+      vanilla: "0.00 (MSE 7.81), 0.05 h"
+      distillation: "0.00 (MSE 0.41), 0.1 h"
+      neural_cbf: "NA (31.28 learned at K = 12), 0.3 h"
+      proposed: "24.62 (56.51 at K = 12), 0.1 h"
+    ablation: "paper (vertical drone): full 24.62%, no finetuning 24.37%, no pretraining 24.00%, no time curriculum
+      23.50%; no refinement 20.04% (MSE 0.2285)"
 
 mpc:
   noise_std: [1.4142136]  # the reference's eps_var = 2 used as a variance

@@ -3,6 +3,13 @@
 #   --set system_params.map=PATH/example_map.yaml --set system_params.start=[0.0,0.0]
 # What differs from the defaults; top level: the reference run (spec 5.3: about 5 h on an RTX 4090).
 system: f1tenth
+case:                     # how the case is run and shown (reachcli/case.py): not part of the config's digest
+  plot: {x: x, y: y, slices: [all], rollouts: 12}
+  filter: true            # the pipeline ends with `reach filter`: the learned value as a safety filter
+  paper:
+    compare: {vanilla: "0.00, 2.0 h", distillation: "0.00, 4.5 h", neural_cbf: "167.14 learned, 20 h",
+              proposed: "76.08, 5.0 h"}
+    ablation: "paper (F1Tenth): full 76.08%, no finetuning 66.53%, no pretraining 65.61%, no time curriculum 0.00%"
 
 mpc:
   num_states: 300000      # 30 batches of 10,000 (the reference's num_MPC_batches x MPC_batch_size)

@@ -2,6 +2,12 @@
 # (R = 0.5 m) on the z axis, T = 1 s. What differs from the defaults; top level: the reference run (about
 # 3 h on an RTX 4090). There is no grid ground truth in 13 dimensions.
 system: quadrotor
+case:                     # how the case is run and shown (reachcli/case.py): not part of the config's digest
+  plot: {x: px, y: py, slices: [all], rollouts: 16}
+  paper:
+    compare: {vanilla: "71.26, 1.6 h", distillation: "42.99, 2.5 h", neural_cbf: "51.70 learned, 6.0 h",
+              proposed: "93.69, 3.0 h"}
+    ablation: "paper (quadrotor): full 93.69%, no finetuning 93.18%, no pretraining 93.87%, no time curriculum 0.00%"
 
 mpc:
   num_states: 200000      # 20 batches of 10,000 (the reference's num_MPC_batches x MPC_batch_size)

@@ -57,9 +57,15 @@ def export_program(checkpoint: str | Path, out: str | Path, example_batch: int =
                    verify_json: str | Path | None = None) -> Path:
     """Write the checkpoint's V and grad_x V as a torch.export program to ``out`` (atomically), checked
     against the network at B = ``example_batch`` and B = 1 before it is written. ``verify_json`` (a report of
-    this checkpoint) puts its certificate in the program's metadata (:func:`certificate_meta`)."""
+    this checkpoint; default: ``verify.json`` beside it, where there is one) puts its certificate in the program's
+    metadata (:func:`certificate_meta`)."""
     if example_batch < 2:  # a batch of 1 would be traced as a constant size
         raise ArgumentError("example_batch", f"must be >= 2, got {example_batch}")
+    checkpoint = Path(checkpoint)
+    if verify_json is None and (checkpoint.parent / "verify.json").exists():
+        verify_json = checkpoint.parent / "verify.json"  # the pipeline's report beside its checkpoint
+    if verify_json is not None and not Path(verify_json).is_file():
+        raise ArgumentError("verify", f"{verify_json}: no such verify report")
     out = files.prepare(out)
     ck = load_checkpoint(checkpoint)
     model = network(ck, "cpu")

@@ -56,3 +56,11 @@ def is_out_of_memory(e: BaseException) -> bool:
     text = str(e)
     return isinstance(e, MemoryError) or type(e).__name__ == "OutOfMemoryError" or (
         isinstance(e, RuntimeError) and ("can't allocate memory" in text or "out of memory" in text))
+
+
+def out_of_memory_message(e: BaseException) -> str | None:
+    """The one line a user gets for an allocation failure (None for any other error)."""
+    if not is_out_of_memory(e):
+        return None
+    why = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
+    return f"out of memory ({why}); lower the config's batch, chunk or sample counts"

@@ -8,7 +8,7 @@ from pathlib import Path
 from reachcli.artifacts import read_attrs, read_json
 from reachcli.certificate import certificate
 from reachcli.errors import ReachError
-from reachcli.pipeline import STAGES, output
+from reachcli.graph import STAGES, output
 
 
 def _set_text(r: dict) -> str:
@@ -204,4 +204,40 @@ def results(root: str | Path = "artifacts", profile: str | None = None) -> str:
         cells = [path.parent.parent.name, prof, str(r.get("seed", "")), cert.text(), rec, conf, mse,
                  f"{secs / 60:.1f} min", date, r.get("commit") or "-", str(r.get("torch_threads", "-"))]
         lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def info(file: Path) -> str:
+    """``reach info``: an artifact's attributes and datasets (a checkpoint's phase and step, a report's table)."""
+    import json
+
+    from reachcli.artifacts import describe_file
+
+    file = Path(file)
+    if file.suffix == ".json":
+        from reachcli.stages.evaluate import read_report
+
+        r = read_report(file)
+        return f"{file}  (verify report of {r.get('system')}, {r.get('model')})\n" + format_report(r)
+    if file.suffix == ".pt" or file.name.endswith(".partial"):
+        from reachcli.checkpoint import load_checkpoint
+
+        ck = load_checkpoint(file)
+        lines = [f"{file}  (checkpoint, {file.stat().st_size / 1e6:.2f} MB)"]
+        for k in ("phase", "step", "lambda", "refinements", "pending_refine", "labels_path", "history", "parents",
+                  "seconds", "system", "system_name", "state_names", "horizon", "mode", "seed", "config_digest",
+                  "stage_digest", "model_config", "torch_version", "torch_threads"):
+            lines.append(f"  {k:<22} {ck.get(k)}")
+        lines.append(f"  {'parameters':<22} {sum(v.numel() for v in ck['model'].values()):,}")
+        lines.append(f"  {'config':<22} {json.dumps(ck['config'], sort_keys=True)[:400]}")
+        return "\n".join(lines)
+    attrs, rows = describe_file(file)
+    lines = [f"{file}  ({attrs.get('kind', '?')}, {file.stat().st_size / 1e6:.2f} MB)"]
+    for k in sorted(attrs):
+        v = attrs[k]
+        if k == "config":
+            v = json.dumps(v, sort_keys=True)
+            v = v if len(v) < 200 else v[:197] + "..."
+        lines.append(f"  {k:<22} {v}")
+    lines += [f"  [{name}] {list(shape)} {dtype} {nbytes / 1e6:.2f} MB" for name, shape, dtype, nbytes in rows]
     return "\n".join(lines)

@@ -8,6 +8,7 @@ same DAG here as subprocesses (a dry run that proves the wiring before a cluster
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import shlex
@@ -16,22 +17,13 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from reachcli import graph
+from reachcli.case import CaseSpec
 from reachcli.config import Config
 from reachcli.errors import ArgumentError, ReachError
-from reachcli.pipeline import TRAINING, output
+from reachcli.graph import SHARED_STAGES, TRAINING, output
 
-# ---- plain data: what the Makefile says per case, and the resources per stage ----------------------
-# The per-case plot flags: these mirror the Makefile's PLOT_<case> (keep the two in step); "{folder}" is
-# the case folder. A case not listed plots with the plot stage's defaults.
-PLOT_FLAGS: dict[str, list[str]] = {
-    "drone2d": ["--labels", "{folder}/boot.h5", "--x", "z", "--y", "vz", "--fix", "K=12"],
-    "quadrotor": ["--x", "px", "--y", "py", "--slice", "all", "--rollouts", "16"],
-    "pubsub": ["--x", "x0", "--y", "x1", "--slice", "all"],
-    "dubins3d": ["--x", "x", "--y", "y", "--slice", "all", "--rollouts", "12"],
-    "f1tenth": ["--x", "x", "--y", "y", "--slice", "all", "--rollouts", "12"],
-}
-FILTER_CASES = ("f1tenth",)  # the Makefile's f1tenth target also runs `reach filter`
-
+# ---- plain data: the resources per stage ----------------------------------------------------
 # Time limit per job (HH:MM:SS) by profile and stage; a curriculum limit is per segment. Training jobs
 # are requeued at their limit and resume from OUT.partial, so theirs bound one slice of the run, not all of
 # it. No profile (the top-level settings: the reference run) and unknown profiles get the paper's.
@@ -47,7 +39,6 @@ TIMES: dict[str, dict[str, str]] = {
 }
 CPUS = {"gpu": 4, "cpu": 8, "light": 2}  # cores per job: beside a GPU, a CPU-only stage, merge/bootstrap/plot
 GPU_STAGES = ("gen-mpc", "ground-truth", "pretrain", "curriculum", "refine", "finetune", "verify", "filter")
-SHARED_STAGES = ("pretrain", "curriculum", "finetune", "verify")  # the stages that run as torchrun ranks
 SIGNAL_LEAD_S = 120  # SIGTERM this long before the time limit: a training step finishes and checkpoints
 MAX_REQUEUES = 20  # a training job that keeps hitting its limit is requeued at most this often
 TASK = "${SLURM_ARRAY_TASK_ID}"  # in an array job's argv: the task's index (the shell expands it)
@@ -71,21 +62,19 @@ class Job:
 
 
 # ---- the plan ----------------------------------------------------------------------------------
-def plan(config: Config, case: str, config_path: Path | None, profile: str | None, seed: int | None, folder: Path,
-         shards: int, device: str, *, ground_truth: bool | None = None, sets: Sequence[str] = (),
+def plan(config: Config, case: CaseSpec, config_path: Path | None, profile: str | None, seed: int | None,
+         folder: Path, shards: int, device: str, *, ground_truth: bool | None = None, sets: Sequence[str] = (),
          gpus: int = 1) -> list[Job]:
-    """The jobs of one case study's pipeline, the stages ``make <case>`` runs, writing into ``folder``.
+    """The jobs of one case study's pipeline, the stages ``reach run`` makes (a walk of the stage graph), writing
+    into ``folder``: gen-mpc as an array and a merge, the curriculum cut at its refinement steps.
 
     ``config`` is what the stages will resolve from ``config_path`` (``None``: ``--system config.system``),
     ``profile``, ``seed`` and ``sets`` (passed on as ``--set``); it decides the curriculum's segments and,
-    with ``ground_truth`` None, whether the system has a ground truth (as ``reach ablation`` decides).
-    With ``gpus`` > 1 (CUDA), the stages that share their work under torchrun (training and verify) run as
-    ``gpus`` ranks of one node.
+    with ``ground_truth`` None, whether the case has a ground truth (as the graph decides). With ``gpus`` > 1
+    (CUDA), the stages that share their work under torchrun (training and verify) run as ``gpus`` ranks of one node.
     """
-    from reachcli import train
     from reachcli.labels.mpc import num_batches
     from reachcli.stages.common import build_system
-    from reachcli.stages.data import has_ground_truth
 
     if shards < 1:
         raise ArgumentError("shards", f"{shards}: must be at least 1")
@@ -96,8 +85,9 @@ def plan(config: Config, case: str, config_path: Path | None, profile: str | Non
         raise ArgumentError("shards", f"{shards}: only {batches} MPC batches to share (mpc.num_states / "
                                       "mpc.batch_size); lower it or mpc.batch_size")
     big_t = float(build_system(config).horizon)
-    if ground_truth is None:
-        ground_truth = has_ground_truth(config)
+    if ground_truth is not None:
+        case = dataclasses.replace(case, truth="auto" if ground_truth else "none")
+    g = graph.Graph(config, case, Path(folder), {})
     folder = Path(folder)
     cuda = device.startswith("cuda")
     limits = TIMES.get(profile or "paper", TIMES["paper"])
@@ -109,7 +99,7 @@ def plan(config: Config, case: str, config_path: Path | None, profile: str | Non
     def f(name: str) -> str:
         return str(folder / name)
 
-    def out(stage: str) -> str:  # a stage's file in the folder, by pipeline.py's table (as the Makefile names it)
+    def out(stage: str) -> str:  # a stage's file in the folder, as the graph names it
         return f(output(stage))
 
     jobs: list[Job] = []
@@ -123,53 +113,71 @@ def plan(config: Config, case: str, config_path: Path | None, profile: str | Non
         jobs.append(Job(name, argv, list(dict.fromkeys(after)), array, gpu, cpus * ranks, limits[stage],
                         stage in TRAINING, outputs, ranks))
 
-    if shards == 1:
-        add("gen-mpc", "gen-mpc", ["--out", out("gen-mpc")], [], [out("gen-mpc")])
-        mpc_job = "gen-mpc"
-    else:
-        parts = [f(f"mpc.shard{i}of{shards}.h5") for i in range(shards)]
-        add("gen-mpc", "gen-mpc", ["--shard", f"{TASK}/{shards}", "--out", f(f"mpc.shard{TASK}of{shards}.h5")], [],
-            parts, array=shards)
-        add("merge", "merge", [*parts, "--out", out("gen-mpc")], ["gen-mpc"], [out("gen-mpc")])
-        mpc_job = "merge"
-    add("bootstrap", "bootstrap", ["--input", out("gen-mpc"), "--out", out("bootstrap")], [mpc_job], [out("bootstrap")])
-    add("pretrain", "pretrain", ["--input", out("bootstrap"), "--out", out("pretrain")], ["bootstrap"],
-        [out("pretrain")])
+    made_by: dict[str, str] = {}  # stage -> the job that writes its file
 
-    # The curriculum in segments: segment i stops after refinement step s_i (--to-time: the window start one
-    # step before it, the last one not yet below its T - k H_R; `reach curriculum` stops once the window is below
-    # it), `reach refine` makes its labels at the checkpoint's window, and segment i + 1 starts there
-    # (--from-time: that window start, which the stage checks). A refinement due at the last step only marks
-    # the result pending, in process as here, so it starts no segment.
-    ckpt, ckpt_job, labels, labels_job, start = out("pretrain"), "pretrain", out("bootstrap"), "bootstrap", []
+    def reads(stage: str) -> tuple[list[str], list[str]]:  # the stage's file flags and the jobs that make them
+        r = g.reads(stage)
+        flags = [a for p, up in r.items() for a in (f"--{p.replace('_', '-')}", out(up))]
+        return flags, [made_by[u] for u in r.values()]
+
+    for stage in g.order(graph.pipeline_targets(case)):
+        made_by[stage] = stage
+        if stage == "gen-mpc" and shards > 1:
+            parts = [f(f"mpc.shard{i}of{shards}.h5") for i in range(shards)]
+            shard_out = f(f"mpc.shard{TASK}of{shards}.h5")
+            add("gen-mpc", "gen-mpc", ["--shard", f"{TASK}/{shards}", "--out", shard_out], [], parts, array=shards)
+            add("merge", "merge", [*parts, "--out", out("gen-mpc")], ["gen-mpc"], [out("gen-mpc")])
+            made_by[stage] = "merge"
+        elif stage == "curriculum":
+            _curriculum(config, g, big_t, add, f, out, made_by)
+        else:
+            args, after = reads(stage)
+            extra = _plot_args(case) if stage == "plot" else []
+            target = str(Path(out(stage)).parent) if stage == "plot" else out(stage)
+            add(stage, stage, [*args, *extra, "--out", target], after, [out(stage)])
+    return jobs
+
+
+def _plot_args(case: CaseSpec) -> list[str]:
+    """The plot stage's flags from the case's ``case.plot``."""
+    p = case.plot
+    args = [*(["--x", p.x] if p.x else []), *(["--y", p.y] if p.y else [])]
+    args += [a for k, v in graph.plot_fix(case).items() for a in ("--fix", f"{k}={v:g}" if isinstance(v, float)
+                                                                     else f"{k}={v}")]
+    args += [a for name in p.slices for a in ("--slice", name)]
+    return args + (["--rollouts", str(p.rollouts)] if p.rollouts else [])
+
+
+def _curriculum(config: Config, g: graph.Graph, big_t: float, add, f, out, made_by: dict[str, str]) -> None:
+    """The curriculum in segments: segment i stops after refinement step s_i (--to-time: the window start one
+    step before it, the last one not yet below its T - k H_R; `reach curriculum` stops once the window is below
+    it), `reach refine` makes its labels at the checkpoint's window, and segment i + 1 starts there (--from-time:
+    that window start, which the stage checks). A refinement due at the last step only marks the result pending,
+    in process as here, so it starts no segment."""
+    from reachcli import train
+
+    r = g.reads("curriculum")
+    ckpt, ckpt_job = (out(r["checkpoint"]), made_by[r["checkpoint"]]) if "checkpoint" in r else (None, None)
+    labels, labels_job = (out(r["input"]), made_by[r["input"]]) if "input" in r else (None, None)
+    start: list[str] = []
     cut = [s for s in train.refine_steps(config, big_t) if s < config.curriculum.steps]
+
+    def files(c, lab) -> list[str]:
+        return [*(["--checkpoint", c] if c else []), *(["--input", lab] if lab else [])]
+
+    def jobs_of(*names) -> list[str]:
+        return [n for n in names if n]
+
     for i, step in enumerate(cut, 1):
         stop = train.window_start(config, "curriculum", step - 1, big_t)
         seg, new = f(f"curriculum.seg{i}.pt"), f(f"curriculum.refine-{i}.h5")
-        add(f"curriculum-{i}", "curriculum", ["--checkpoint", ckpt, "--input", labels, *start,
-                                              "--to-time", repr(stop), "--out", seg], [ckpt_job, labels_job], [seg])
+        add(f"curriculum-{i}", "curriculum", [*files(ckpt, labels), *start, "--to-time", repr(stop), "--out", seg],
+            jobs_of(ckpt_job, labels_job), [seg])
         add(f"refine-{i}", "refine", ["--checkpoint", seg, "--out", new], [f"curriculum-{i}"], [new])
         ckpt, ckpt_job, labels, labels_job = seg, f"curriculum-{i}", new, f"refine-{i}"
         start = ["--from-time", repr(train.window_start(config, "curriculum", step, big_t))]
-    add("curriculum", "curriculum", ["--checkpoint", ckpt, "--input", labels, *start, "--out", out("curriculum")],
-        [ckpt_job, labels_job], [out("curriculum")])
-    add("finetune", "finetune", ["--checkpoint", out("curriculum"), "--out", out("finetune")], ["curriculum"],
-        [out("finetune")])
-    gt_arg, gt_job = (["--ground-truth", out("ground-truth")], ["ground-truth"]) if ground_truth else ([], [])
-    if ground_truth:
-        add("ground-truth", "ground-truth", ["--out", out("ground-truth")], [], [out("ground-truth")])
-    add("verify", "verify", ["--checkpoint", out("finetune"), *gt_arg, "--out", out("verify")],
-        ["finetune", *gt_job], [out("verify")])
-    flags = [a.replace("{folder}", str(folder)) for a in PLOT_FLAGS.get(case, [])]
-    add("plot", "plot", ["--checkpoint", out("finetune"), "--verify", out("verify"), *gt_arg, *flags,
-                         "--out", str(Path(out("plot")).parent)], ["finetune", "verify", *gt_job],
-        [out("plot")])
-    if case in FILTER_CASES:
-        model = config.filter.model  # finetune: with the pipeline's verify report, which is of that checkpoint
-        report = ["--verify", out("verify")] if model == "finetune" else []
-        add("filter", "filter", ["--checkpoint", out(model), *report, "--out", out("filter")],
-            ["finetune", "verify"], [out("filter")])
-    return jobs
+    add("curriculum", "curriculum", [*files(ckpt, labels), *start, "--out", out("curriculum")],
+        jobs_of(ckpt_job, labels_job), [out("curriculum")])
 
 
 def order(jobs: Sequence[Job]) -> list[Job]:

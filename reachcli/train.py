@@ -26,8 +26,8 @@ from reachcli.artifacts import LabelSet
 from reachcli.checkpoint import TrainState, save_checkpoint
 from reachcli.config import Config
 from reachcli.errors import ReachError
+from reachcli.graph import stage_digest
 from reachcli.model import ValueNetwork, micro_batches
-from reachcli.pipeline import stage_digest
 from reachcli.progress import bar
 from systems.base import System
 

@@ -119,20 +119,16 @@ def test_a_report_records_the_commit_and_date_of_its_code():
     json.dumps(r)
 
 
-def test_a_file_is_reused_only_when_made_with_the_stages_settings(tmp_path, monkeypatch):
-    """made_with compares the digest of the sections a stage reads, from the config stored in the artifact: an edit
-    of a section the stage reads makes it stale (and reusable() logs the remake), an edit elsewhere does not; the
-    ablation remakes a stale stage and everything after it."""
-    import importlib
-
+def test_a_file_is_made_with_the_stages_settings_when_its_stored_config_says_so(tmp_path):
+    """made_with (the graph's rule for artifacts made before its stamps) compares the digest of the sections a stage
+    reads, from the config stored in the artifact: an edit of a section the stage reads makes it stale, an edit
+    elsewhere does not."""
     import torch
+    from conftest import PIPELINE
 
     from reachcli.checkpoint import FORMAT
     from reachcli.config import load_config
-    from reachcli.pipeline import made_with, output, reusable
-
-    ablation = importlib.import_module("reachcli.stages.ablation")
-    from conftest import PIPELINE
+    from reachcli.runner import made_with
 
     cfg = load_config(PIPELINE, "smoke")
     edited = load_config(PIPELINE, "smoke", ["curriculum.steps=41"])
@@ -145,25 +141,6 @@ def test_a_file_is_reused_only_when_made_with_the_stages_settings(tmp_path, monk
     ck = fake(tmp_path / "curriculum.pt", cfg)
     assert made_with(ck, cfg, "curriculum") and made_with(ck, elsewhere, "curriculum")
     assert not made_with(ck, edited, "curriculum") and made_with(ck, edited, "pretrain")
-    said = []
-    assert not reusable(ck, edited, "curriculum", said.append) and "remaking it" in said[0]
     write_json(tmp_path / "verify.json", {"config": cfg.to_dict()})
     assert made_with(tmp_path / "verify.json", cfg, "verify") and not made_with(tmp_path / "verify.json", elsewhere,
                                                                                  "verify")
-    # the ablation's runner: pretrain and curriculum of the old config, edited curriculum -> curriculum and
-    # finetune remade, pretrain kept, and the report verified again
-    d = tmp_path / "variant"
-    d.mkdir()
-    for stage in ("pretrain", "curriculum", "finetune"):
-        fake(d / output(stage), cfg)
-    calls = []
-    monkeypatch.setattr(ablation.training, "pretrain", lambda c, b, out: calls.append("pretrain") or fake(out, c))
-    monkeypatch.setattr(ablation.training, "curriculum",
-                        lambda c, b, i, out: calls.append("curriculum") or fake(out, c))
-    monkeypatch.setattr(ablation.training, "finetune", lambda c, i, out: calls.append("finetune") or fake(out, c))
-    monkeypatch.setattr(ablation.evaluate, "verify", lambda c, m, out, *a, **k: calls.append("verify") or {})
-    ablation._train_and_verify(edited, tmp_path, d, None, lambda m: None)
-    assert calls == ["curriculum", "finetune", "verify"]
-    calls.clear()
-    ablation._train_and_verify(cfg, tmp_path, d, None, lambda m: None)  # back to the old config: all remade
-    assert calls == ["curriculum", "finetune", "verify"]

@@ -9,6 +9,7 @@ from conftest import PIPELINE
 
 from reachcli import stages
 from reachcli.artifacts import read_attrs
+from reachcli.case import read_case
 from reachcli.checkpoint import load_checkpoint
 from reachcli.config import load_config
 from reachcli.stages import compare
@@ -80,12 +81,16 @@ def test_compare_end_to_end_on_the_smoke_profile(tmp_path):
     stamp, said = rep.stat().st_mtime_ns, []
     again = compare.compare(lambda more: load_config(PIPELINE, "smoke", [*extra, *more]), b, ["vanilla"],
                             log=said.append)
-    assert rep.stat().st_mtime_ns == stamp and any("reused" in m for m in said)  # the same model: not verified again
+    assert rep.stat().st_mtime_ns == stamp and any("verify.json: up to date" in m for m in said)  # not verified again
     assert again["rows"] == table["rows"]
     van_pt = b / "compare" / "vanilla" / "curriculum.pt"
-    os.utime(van_pt, ns=(stamp + 10**9, stamp + 10**9))  # a model written after its report: verified again
+    os.utime(van_pt, ns=(stamp + 10**9, stamp + 10**9))  # the same bytes, touched: still not verified again
     compare.compare(lambda more: load_config(PIPELINE, "smoke", [*extra, *more]), b, ["vanilla"], log=lambda m: None)
-    assert rep.stat().st_mtime_ns != stamp
+    assert rep.stat().st_mtime_ns == stamp
+    said = []  # another training rate: the model is trained again, so its report is made again (verify unchanged)
+    compare.compare(lambda more: load_config(PIPELINE, "smoke", [*extra, "train.lr=1e-4", *more]), b, ["vanilla"],
+                    log=said.append)
+    assert rep.stat().st_mtime_ns != stamp and any("an input changed" in m for m in said)
     said = []
     compare.compare(lambda more: load_config(PIPELINE, "smoke", [*extra, "compare.cbf_omega=5", *more]), b,
                     ["neural_cbf"], log=said.append)
@@ -104,7 +109,7 @@ def test_the_ablation_runs_for_a_case_without_a_ground_truth(tmp_path):
     assert [r["variant"] for r in rows] == ["full", "no finetuning"]
     assert all(r["mse"] is None and r["fp"] is None for r in rows)
     assert not (tmp_path / "groundtruth.h5").exists()
-    text = format_table(rows, "fig4", "quadrotor")
+    text = format_table(rows, "fig4", read_case(path).paper.ablation)
     failed = [r["variant"] for r in rows if r["not_verified"]]  # one line each says why (at smoke size, likely)
     assert "paper (quadrotor): full 93.69%" in text and text.count("\n") == 3 + len(failed)
     assert all(f"{v}: not verified: " in text for v in failed)
@@ -246,19 +251,21 @@ def test_distillation_reproduces_labels_it_can_fit(tmp_path):
     assert err < 0.1 * float(want.std()) and err < 0.2 * float(before)
 
 
-def test_a_row_asks_only_for_the_pipeline_stages_it_reads(tmp_path):
-    """Vanilla and distillation need nothing of the case's pipeline (they can train beside it); the proposed
-    row needs its finetune and verify report, the CBF its labels, each named in the error."""
-    from reachcli.errors import ReachError
-
+def test_a_row_makes_only_the_pipeline_stages_it_reads(tmp_path):
+    """Vanilla and distillation read nothing of the case's pipeline but its truth; the CBF row reads its labels; the
+    proposed row its model and verify report: each walk makes what is missing of them and nothing more."""
     def make(more):
         return load_config(PIPELINE, "smoke", ["curriculum.steps=2", "pretrain.steps=0", "finetune.steps=0",
                                                 "compare.rollout_samples=50", *more])
 
-    with pytest.raises(ReachError, match=r"finetune.pt is missing, and the proposed row needs it"):
-        compare.compare(make, tmp_path, ["proposed"], log=lambda m: None)
-    with pytest.raises(ReachError, match=r"boot.h5 is missing, and the neural_cbf row needs it"):
-        compare.compare(make, tmp_path, ["vanilla", "neural_cbf"], log=lambda m: None)
-    assert not (tmp_path / "compare" / "vanilla").exists()  # refused before any work
+    def made():
+        return sorted(p.name for p in tmp_path.iterdir() if p.is_file())
+
     table = compare.compare(make, tmp_path, ["vanilla"], log=lambda m: None)
     assert [r["method"] for r in table["rows"]] == ["vanilla"] and "figure" not in table
+    assert made() == ["compare.json", "compare.md", "groundtruth.h5"]
+    compare.compare(make, tmp_path, ["neural_cbf"], log=lambda m: None)
+    assert made() == ["boot.h5", "compare.json", "compare.md", "groundtruth.h5", "mpc.h5"]
+    table = compare.compare(make, tmp_path, ["proposed"], log=lambda m: None)
+    assert "finetune.pt" not in made() and {"curriculum.pt", "verify.json"} <= set(made())
+    assert table["rows"][0]["model"] == str(tmp_path / "curriculum.pt")  # no finetune steps: the curriculum's row

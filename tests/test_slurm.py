@@ -3,7 +3,6 @@ local run of it that equals the Makefile's chain bit for bit."""
 
 import json
 import os
-import re
 import stat
 import subprocess
 import sys
@@ -16,7 +15,8 @@ import pytest
 import torch
 from conftest import PIPELINE, ROOT
 
-from reachcli import slurm, stages, train
+from reachcli import graph, slurm, stages, train
+from reachcli.case import CaseSpec, all_cases, find_config, read_case
 from reachcli.config import load_config
 from reachcli.errors import ArgumentError, ReachError
 
@@ -29,7 +29,8 @@ def smoke(*sets):
 
 def smoke_plan(folder, shards=2, device="cpu", sets=(), **kw):
     cfg = smoke(*sets)
-    return cfg, slurm.plan(cfg, "drone2d", PIPELINE, "smoke", None, Path(folder), shards, device, sets=sets, **kw)
+    return cfg, slurm.plan(cfg, read_case(PIPELINE), PIPELINE, "smoke", None, Path(folder), shards, device, sets=sets,
+                           **kw)
 
 
 def flag(job, name):
@@ -96,7 +97,7 @@ def test_one_shard_no_refinement_seed_and_sets(tmp_path):
     assert [j.name for j in cur] == ["curriculum"] and flag(cur[0], "--input") == str(tmp_path / "boot.h5")
     assert flag(cur[0], "--set") == "curriculum.refine=false"
     cfg = load_config(PIPELINE, "paper", [], seed=3)
-    jobs = slurm.plan(cfg, "drone2d", PIPELINE, "paper", 3, tmp_path, 1, "cuda", ground_truth=False)
+    jobs = slurm.plan(cfg, read_case(PIPELINE), PIPELINE, "paper", 3, tmp_path, 1, "cuda", ground_truth=False)
     by = {j.name: j for j in jobs}
     assert flag(by["pretrain"], "--seed") == "3" and "ground-truth" not in by
     assert "--ground-truth" not in by["verify"].argv and by["pretrain"].time == slurm.TIMES["paper"]["pretrain"]
@@ -109,25 +110,29 @@ def test_bad_shards_are_one_line():
         smoke_plan("x", shards=3)
 
 
-def makefile_plot_flags() -> dict[str, str]:
-    text = (ROOT / "Makefile").read_text()
-    return {m[1]: m[2].strip() for m in re.finditer(r"^PLOT_(\w+) = (.*)$", text, re.M)}
-
-
-def test_the_per_case_tables_mirror_the_makefile(tmp_path):
-    make = makefile_plot_flags()
-    assert set(make) == set(slurm.PLOT_FLAGS)
-    for case, flags in slurm.PLOT_FLAGS.items():
-        assert " ".join(flags).replace("{folder}", "artifacts/$*") == make[case], case
-    text = (ROOT / "Makefile").read_text()
-    gt_cases = set(re.search(r"^GT_CASES := ([\w ]+)", text, re.M)[1].split())
-    cases = set(re.search(r"^CASES := ([\w ]+)", text, re.M)[1].split()) | {"f1tenth"}
-    for case in sorted(cases):
-        path = ROOT / ("examples/dubins3d.yaml" if case == "dubins3d" else f"pipelines/{case}.yaml")
-        cfg = load_config(path, "smoke")
-        jobs = {j.name: j for j in slurm.plan(cfg, case, path, "smoke", None, tmp_path, 1, "cpu")}
-        assert ("ground-truth" in jobs) == (case in gt_cases), case
-        assert ("filter" in jobs) == (case == "f1tenth"), case
+def test_each_cases_plan_is_the_walk_reach_run_makes(tmp_path):
+    """The plan's stages are the graph's order for the case's pipeline (truth, filter), its plot job carries the case's
+    plot section as flags, and every job reads only files an earlier job writes."""
+    for case in all_cases():
+        path = find_config(case)
+        spec, cfg = read_case(path), load_config(path, "smoke")
+        jobs = slurm.plan(cfg, spec, path, "smoke", None, tmp_path, 1, "cpu")
+        walk = graph.Graph(cfg, spec, tmp_path, {}).order(graph.pipeline_targets(spec))
+        assert list(dict.fromkeys(j.argv[0] for j in jobs if j.argv[0] != "refine")) == walk, case
+        plot_job = next(j for j in jobs if j.name == "plot")
+        plot, p = plot_job.argv, spec.plot
+        assert flag(plot_job, "--x") == p.x and flag(plot_job, "--y") == p.y, case
+        assert ("--labels" in plot) == p.labels and (flag(plot_job, "--rollouts") or "0") == str(p.rollouts), case
+        assert [plot[i + 1] for i, a in enumerate(plot) if a == "--slice"] == p.slices, case
+        made = set()
+        for j in slurm.order(jobs):
+            files = [j.argv[i + 1] for i, a in enumerate(j.argv) if a in ("--input", "--checkpoint", "--verify",
+                                                                             "--ground-truth", "--labels")]
+            assert set(files) <= made, (case, j.name, files)
+            made |= set(j.outputs)
+    drone = next(j for j in slurm.plan(smoke(), read_case(PIPELINE), PIPELINE, "smoke", None, tmp_path, 1, "cpu")
+                 if j.name == "plot")
+    assert flag(drone, "--fix") == "K=12"
 
 
 def test_the_filter_job_reads_the_checkpoint_filter_model_names(tmp_path):
@@ -136,7 +141,7 @@ def test_the_filter_job_reads_the_checkpoint_filter_model_names(tmp_path):
     path = ROOT / "pipelines" / "f1tenth.yaml"
     for profile, model, report in (("cpu", "curriculum.pt", False), ("smoke", "finetune.pt", True)):
         cfg = load_config(path, profile)
-        job = {j.name: j for j in slurm.plan(cfg, "f1tenth", path, profile, None, tmp_path, 1, "cpu")}["filter"]
+        job = {j.name: j for j in slurm.plan(cfg, read_case(path), path, profile, None, tmp_path, 1, "cpu")}["filter"]
         ck = job.argv[job.argv.index("--checkpoint") + 1]
         assert Path(ck).name == model and ("--verify" in job.argv) == report, (profile, job.argv)
 
@@ -294,7 +299,7 @@ def test_several_gpus_run_training_and_verify_as_torchrun_ranks(tmp_path):
     """--gpus 2 on CUDA: the stages that share their work under torchrun launch two ranks on two GPUs, with the
     job's cores split between them; the others stay single-process on one GPU; the CLI writes the scripts."""
     cfg = load_config(ROOT / "pipelines" / "quadrotor.yaml", "paper", [], device="cuda")
-    jobs = {j.name: j for j in slurm.plan(cfg, "quadrotor", ROOT / "pipelines" / "quadrotor.yaml", "paper", None,
+    jobs = {j.name: j for j in slurm.plan(cfg, CaseSpec(), ROOT / "pipelines" / "quadrotor.yaml", "paper", None,
                                           tmp_path / "case", 8, "cuda", gpus=2)}
     assert {n for n, j in jobs.items() if j.ranks == 2} == {"pretrain", "curriculum-1", "curriculum-2",
                                                              "curriculum-3", "curriculum-4", "curriculum",
@@ -306,7 +311,7 @@ def test_several_gpus_run_training_and_verify_as_torchrun_ranks(tmp_path):
     assert 'OMP_NUM_THREADS="$(( ${SLURM_CPUS_PER_TASK:-8} / 2 ))"' in cur
     assert "#SBATCH --gres=gpu:1" in texts["refine-2.sbatch"] and "torch.distributed" not in texts["refine-2.sbatch"]
     with pytest.raises(ArgumentError, match="must be 1, or more with --device cuda"):
-        slurm.plan(load_config(PIPELINE, "smoke", []), "drone2d", PIPELINE, "smoke", None, tmp_path, 2, "cpu", gpus=2)
+        slurm.plan(load_config(PIPELINE, "smoke", []), CaseSpec(), PIPELINE, "smoke", None, tmp_path, 2, "cpu", gpus=2)
     r = subprocess.run([sys.executable, "-m", "reachcli.cli", "slurm", "--config", str(ROOT / "pipelines" /
                         "quadrotor.yaml"), "--profile", "paper", "--device", "cuda", "--gpus", "2", "--shards", "8",
                         "--out", str(tmp_path / "scripts")], capture_output=True, text=True, cwd=tmp_path)

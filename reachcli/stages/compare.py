@@ -18,33 +18,24 @@ from pathlib import Path
 
 import torch
 
-from reachcli import cbf, rng
+from reachcli import cbf, graph, rng, runner
 from reachcli import verify as ver
 from reachcli.artifacts import provenance, read_json, read_labels, write_json
+from reachcli.case import CaseSpec, find_config, read_case
 from reachcli.certificate import table_fields
 from reachcli.checkpoint import load_checkpoint, partial_path
 from reachcli.config import Config
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.files import atomic_buffer, exclusive_scope, write_bytes
 from reachcli.files import prepare as files_prepare
+from reachcli.graph import output
 from reachcli.load import load_value_function
 from reachcli.model import ModelConfig
-from reachcli.pipeline import output, reusable
-from reachcli.stages import data, evaluate, training
 from reachcli.stages.common import build_system, resolve_device
 
 METHODS = ("proposed", "vanilla", "distillation", "neural_cbf")
-NEEDS = {"proposed": ("finetune", "verify"), "neural_cbf": ("bootstrap",)}  # the case's stages a row reads
-# the paper's Table II (recovered volume %, the CBF's learned volume; pubsub as shares of the true set) and hours
-PAPER = {
-    "drone2d": {"vanilla": "0.00 (MSE 7.81), 0.05 h", "distillation": "0.00 (MSE 0.41), 0.1 h",
-                "neural_cbf": "NA (31.28 learned at K = 12), 0.3 h", "proposed": "24.62 (56.51 at K = 12), 0.1 h"},
-    "quadrotor": {"vanilla": "71.26, 1.6 h", "distillation": "42.99, 2.5 h", "neural_cbf": "51.70 learned, 6.0 h",
-                  "proposed": "93.69, 3.0 h"},
-    "f1tenth": {"vanilla": "0.00, 2.0 h", "distillation": "0.00, 4.5 h", "neural_cbf": "167.14 learned, 20 h",
-                "proposed": "76.08, 5.0 h"},
-    "pubsub": {"vanilla": "38.21 of the true set (MSE 11.27), 1.3 h", "proposed": "97.14 (MSE 0.0062), 2.8 h"},
-}
+NEEDS = {"proposed": ("verify",), "neural_cbf": ("bootstrap",)}  # the case's stages a row reads
+BASELINES = {"vanilla": "curriculum", "distillation": "pretrain"}  # the checkpoint each one verifies
 
 
 def budget(cfg: Config) -> int:
@@ -176,19 +167,6 @@ def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
             "slice_recovered": None, "model": str(path), "config_digest": cfg.digest()}
 
 
-def _verified(cfg: Config, model: Path, out: Path, gt: Path | None, log) -> dict:
-    """``reach verify`` of a baseline's model, or its earlier report where that is of this model file (not
-    rewritten since), this config and this ground truth: a rerun of the table does not verify again."""
-    if out.exists():
-        old = read_json(out)
-        same_truth = (old.get("ground_truth") or {}).get("file") == (str(gt) if gt is not None else None)
-        if (old.get("model"), old.get("config_digest")) == (str(model), cfg.digest()) and same_truth \
-                and model.stat().st_mtime_ns <= out.stat().st_mtime_ns:
-            log(f"{out}: the report of this model and config, reused")
-            return old
-    return evaluate.verify(cfg, model, out, None, gt, log=log)
-
-
 def _merge(path: Path, rows: list[dict], cfg: Config) -> list[dict]:
     """This call's rows, with the other methods' rows of an earlier table of the same case, seed and budget kept
     (``--method X`` updates X's row), in :data:`METHODS` order."""
@@ -201,11 +179,13 @@ def _merge(path: Path, rows: list[dict], cfg: Config) -> list[dict]:
 
 
 def compare(make_config: Callable[[list[str]], Config], base: str | Path, methods: list[str] | None = None,
-            log=print) -> dict:
-    """Train the methods that are missing under ``base/compare/<method>``, verify them, and write Table II to
-    ``base/compare.json`` and ``base/compare.md`` (the rows of methods not run this time kept from an earlier table
-    of the same case, seed and budget). The proposed method is the case's own pipeline in ``base``."""
+            log=print, case: CaseSpec | None = None) -> dict:
+    """Make each method's model under ``base/compare/<method>`` (a walk of the stage graph with the method's
+    overrides, remaking only what is stale), verify it, and write Table II to ``base/compare.json`` and
+    ``base/compare.md`` (the rows of methods not run this time kept from an earlier table of the same case, seed
+    and budget). The proposed method is the case's own pipeline in ``base``, made first where it is missing."""
     base = Path(base)
+    case = case or CaseSpec()
     names = list(methods or METHODS)
     bad = [m for m in names if m not in METHODS]
     if bad:
@@ -215,13 +195,10 @@ def compare(make_config: Callable[[list[str]], Config], base: str | Path, method
     if system.mode != "avoid" and "neural_cbf" in names and methods is None:
         names.remove("neural_cbf")  # as in the paper: no CBF row for a reach problem
     device = resolve_device(cfg.device)
-    gt = base / output("ground-truth")
-    gt = gt if gt.exists() else None
-    for name in names:  # vanilla and distillation need nothing of the pipeline: they can run beside it
-        for need in NEEDS.get(name, ()):
-            if not (base / output(need)).exists():
-                raise ReachError(f"compare: {base / output(need)} is missing, and the {name} row needs it: run the "
-                                 f"case's pipeline first (make {cfg.system} or the stages)")
+    truth = graph.has_truth(cfg, case)
+    needs = [s for name in names for s in NEEDS.get(name, ())] + (["ground-truth"] if truth else [])
+    runner.run(cfg, case, base, list(dict.fromkeys(needs)), log=log)  # what the rows read of the case's pipeline
+    gt = base / output("ground-truth") if truth else None
     rows = []
     for name in names:
         # one stream per method: a row does not depend on which other methods this call runs
@@ -231,28 +208,17 @@ def compare(make_config: Callable[[list[str]], Config], base: str | Path, method
         if name == "proposed":
             secs = sum(float(load_checkpoint(base / output(s)).get("seconds", 0.0))
                        for s in ("pretrain", "curriculum", "finetune") if (base / output(s)).exists())
-            rows.append(_value_row(name, cfg, base / output("finetune"), read_json(base / output("verify")), secs,
-                                   device, g))
+            rows.append(_value_row(name, cfg, base / output(graph.model_stage(cfg)), read_json(base / output("verify")),
+                                   secs, device, g))
         elif name == "neural_cbf":
             rows.append(_cbf_row(cfg, base, d, device, g, log))
         else:
             mc = make_config(overrides(name, cfg))
-            # a file is reused only where it was made with this config's values of its stage's sections
-            if name == "vanilla":
-                model = d / output("curriculum")
-                if not reusable(model, mc, "curriculum", log):
-                    training.curriculum(mc, None, None, model)
-            else:
-                labels, model = d / output("bootstrap"), d / output("pretrain")
-                fresh = reusable(d / output("gen-mpc"), mc, "gen-mpc", log) and reusable(labels, mc, "bootstrap", log)
-                if not fresh:
-                    data.gen_mpc(mc, d / output("gen-mpc"))
-                    data.bootstrap(mc, d / output("gen-mpc"), labels)
-                if not fresh or not reusable(model, mc, "pretrain", log):
-                    training.pretrain(mc, labels, model)
-            report = _verified(mc, model, d / output("verify"), gt, log)
-            rows.append(_value_row(name, mc, model, report, float(load_checkpoint(model).get("seconds", 0.0)),
-                                   device, g))
+            runner.run(mc, case, d, ["verify"], model=BASELINES[name], log=log,
+                      shared={"ground-truth": gt} if gt is not None else {})
+            model = d / output(BASELINES[name])
+            rows.append(_value_row(name, mc, model, read_json(d / output("verify")),
+                                   float(load_checkpoint(model).get("seconds", 0.0)), device, g))
     merged = _merge(base / "compare.json", rows, cfg)
     table = {**provenance(cfg, "compare", [r["model"] for r in merged]), "budget_steps": budget(cfg),
              "slice": next(iter(cfg.verify.slices), None), "rows": merged}
@@ -311,6 +277,14 @@ def format_table(table: dict) -> str:
     return "\n".join(lines)
 
 
+def _paper(case: str) -> dict[str, str]:
+    """The paper's Table II row texts of a case, from its file's ``case.paper.compare`` (none for an unknown case)."""
+    try:
+        return read_case(find_config(case)).paper.compare
+    except ReachError:
+        return {}
+
+
 def gather(root: str | Path, profile: str) -> str:
     """Every case's ``compare.json`` under ``root/<case>/<profile>`` in one markdown table, the paper's beside."""
     root = Path(root)
@@ -326,5 +300,5 @@ def gather(root: str | Path, profile: str) -> str:
             mse = "-" if r["mse"] is None else f"{r['mse']:.4f}"
             lines.append(f"| {case} | {r['method']} | {_pct(r['learned_volume'])} | {_recovered(r)} | "
                          f"{mse} | {_pct(r['rollout_failure_rate'])} | {r['train_seconds']:.0f} | "
-                         f"{PAPER.get(case, {}).get(r['method'], '')} |")
+                         f"{_paper(case).get(r['method'], '')} |")
     return "\n".join(lines)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -27,8 +28,11 @@ from reachcli.progress import bar
 from reachcli.stages.common import build_system, resolve_device
 
 
-def parse_shard(text: str | None) -> tuple[int, int] | None:
-    """``'i/n'`` -> (i, n); ``None`` or ``''`` -> None."""
+def parse_shard(text: str | None, env: Mapping[str, str] | None = None) -> tuple[int, int] | None:
+    """``'i/n'`` -> (i, n); ``None`` or ``''`` -> None, or with ``env`` a SLURM array task's
+    (``SLURM_ARRAY_TASK_ID`` of ``SLURM_ARRAY_TASK_COUNT``) where it has one."""
+    if text is None and env is not None and "SLURM_ARRAY_TASK_ID" in env and "SLURM_ARRAY_TASK_COUNT" in env:
+        text = f"{env['SLURM_ARRAY_TASK_ID']}/{env['SLURM_ARRAY_TASK_COUNT']}"
     if text is None or text == "":
         return None
     try:

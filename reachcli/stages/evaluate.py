@@ -13,8 +13,8 @@ from reachcli.certificate import certificate
 from reachcli.checkpoint import metrics_path
 from reachcli.config import Config, check_feasible
 from reachcli.errors import ArgumentError, ReachError
+from reachcli.graph import TRAINING, output
 from reachcli.load import load_value_function
-from reachcli.pipeline import TRAINING, output
 from reachcli.stages.common import build_system, resolve_device
 from reachcli.valuefn import ValueFunction
 from systems.base import System

@@ -19,9 +19,9 @@ from reachcli.artifacts import read_labels, write_labels
 from reachcli.checkpoint import TrainState
 from reachcli.config import Config
 from reachcli.errors import ArgumentError, ReachError
+from reachcli.graph import stage_digest
 from reachcli.labels import policy
 from reachcli.model import build_model
-from reachcli.pipeline import stage_digest
 from reachcli.progress import note
 from reachcli.stages.common import build_system, resolve_device
 from reachcli.valuefn import NetworkValueFunction
