@@ -2,8 +2,11 @@
 
 The solver marches the time-to-go s = T - t from V(x, T) = l(x): dV/ds = H_LF(x, p-, p+), then
 V <- min(V, l) after every step (the VI's obstacle term; the same for avoid and reach, only H's
-direction differs). H_LF is the Lax-Friedrichs numerical Hamiltonian
-H(x, (p- + p+)/2) + sum_i alpha_i (p+_i - p-_i) / 2 with alpha_i >= max_u |f_i(x, u)|, the one-sided
+direction differs). A reach_avoid problem starts from max(l, -g) and takes V <- max(min(V, l), -g) after
+every step (target and obstacle both enforced, as ``hj_reachability`` does). H is the game's Hamiltonian
+where the system has a disturbance (the control optimises, the disturbance opposes). H_LF is the
+Lax-Friedrichs numerical Hamiltonian
+H(x, (p- + p+)/2) + sum_i alpha_i (p+_i - p-_i) / 2 with alpha_i >= max_{u,d} |f_i(x, u, d)|, the one-sided
 derivatives p-/p+ come from an upwind WENO5 (or ENO2 / first-order) scheme, the time steps are
 CFL-limited and integrated by the third-order TVD Runge-Kutta scheme. Pure functions, as in
 ``hj_reachability``; boundaries are linear extrapolation "away from zero" (its default too), except
@@ -15,7 +18,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -170,18 +173,28 @@ class AffineTerms:
     gains: list[list[tuple[int, torch.Tensor]]]  # per control j: (i, G_ij) for the entries not zero everywhere
     lo: list[torch.Tensor]
     hi: list[torch.Tensor]
-    sign: float  # +1: the control maximises (avoid), -1: it minimises (reach)
+    sign: float  # +1: the control maximises (avoid), -1: it minimises (reach); a disturbance does the opposite
+    dgains: list[list[tuple[int, torch.Tensor]]] = field(default_factory=list)  # per disturbance: (i, G_d,ij)
+    dlo: list[torch.Tensor] = field(default_factory=list)
+    dhi: list[torch.Tensor] = field(default_factory=list)
 
     def hamiltonian(self, cols: list[torch.Tensor | None]) -> torch.Tensor:
         """ControlAffineSystem.hamiltonian from the costate's columns (None: a zero column)."""
         hf = _sum(cols[i] * f for i, f in self.f0 if cols[i] is not None)
-        hu = None
-        for terms, lo, hi in zip(self.gains, self.lo, self.hi, strict=True):
+        hu = self._extremes(cols, self.gains, self.lo, self.hi, self.sign)
+        hd = self._extremes(cols, self.dgains, self.dlo, self.dhi, -self.sign)
+        h = _sum([hf, hu, hd])
+        return h if h is not None else torch.zeros_like(next(c for c in cols if c is not None))
+
+    @staticmethod
+    def _extremes(cols, gains, lo, hi, sign: float) -> torch.Tensor | None:
+        """sum_j g_j e_j with g_j = sum_i p_i G_ij and e_j the box's extreme point on the side of sign * g_j."""
+        total = None
+        for terms, low, high in zip(gains, lo, hi, strict=True):
             g = _sum(cols[i] * gij for i, gij in terms if cols[i] is not None)
             if g is not None:
-                hu = _sum([hu, g * torch.where(self.sign * g >= 0, hi, lo)])
-        h = _sum([hf, hu])
-        return h if h is not None else torch.zeros_like(next(c for c in cols if c is not None))
+                total = _sum([total, g * torch.where(sign * g >= 0, high, low)])
+        return total
 
 
 def _sum(terms) -> torch.Tensor | None:
@@ -205,14 +218,24 @@ def affine_terms(system: System, states: torch.Tensor) -> AffineTerms | None:
     def nonzero(t: torch.Tensor) -> bool:
         return bool((t != 0).any())
 
+    def entries(g: torch.Tensor) -> list[list[tuple[int, torch.Tensor]]]:
+        return [[(i, g[..., i, j].contiguous()) for i in range(g.shape[-2]) if nonzero(g[..., i, j])]
+                for j in range(g.shape[-1])]
+
     n, m = f0.shape[-1], jac.shape[-1]
-    return AffineTerms(
+    terms = AffineTerms(
         f0=[(i, f0[..., i].contiguous()) for i in range(n) if nonzero(f0[..., i])],
-        gains=[[(i, jac[..., i, j].contiguous()) for i in range(n) if nonzero(jac[..., i, j])] for j in range(m)],
+        gains=entries(jac),
         lo=[lo[..., j].contiguous() for j in range(m)],
         hi=[hi[..., j].contiguous() for j in range(m)],
         sign=float(system.sign),
     )
+    if system.disturbance_dim:
+        dlo, dhi = system.disturbance_box(states)
+        terms.dgains = entries(system.disturbance_jacobian(states))
+        terms.dlo = [dlo[..., j].contiguous() for j in range(system.disturbance_dim)]
+        terms.dhi = [dhi[..., j].contiguous() for j in range(system.disturbance_dim)]
+    return terms
 
 
 def affine_rate(
@@ -291,9 +314,11 @@ def solve(
     ``obstacle=False`` drops the min with l: the value of the terminal cost alone (used by
     decompositions that need the value of reaching the target exactly at a time). ``fast=False`` takes the
     generic Hamiltonian for a control-affine system too (the plain path the fast one is tested against).
+    A reach_avoid system's obstacle g is enforced every step, V <- max(V, -g), and at T: V(x, T) = max(l, -g).
     """
     states = grid.states()
     target = system.boundary(states)
+    blocked = -system.obstacle(states) if system.mode == "reach_avoid" else None
     alpha = dissipation(system, states, cfg.dissipation)
     spacings = grid.spacings
     active = [i for i in range(system.state_dim) if float(alpha[..., i].max()) > 0]
@@ -323,10 +348,11 @@ def solve(
             v1 = v + dt * rate(v)
             v2 = 0.75 * v + 0.25 * (v1 + dt * rate(v1))
             v_new = v / 3 + 2 / 3 * (v2 + dt * rate(v2))
-        return torch.minimum(v_new, target) if obstacle else v_new
+        v_new = torch.minimum(v_new, target) if obstacle else v_new
+        return v_new if blocked is None else torch.maximum(v_new, blocked)
 
     step_fn = compiled(step) if cfg.compile else step
-    v = target.clone()
+    v = target.clone() if blocked is None else torch.maximum(target, blocked)
     out = [v.cpu().numpy().copy()]
     s, steps = 0.0, 0
     start = time.perf_counter()

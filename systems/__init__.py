@@ -6,16 +6,17 @@ import importlib
 import os
 import sys
 
+from systems.air3d import Air3D
 from systems.base import ControlAffineSystem, System
 from systems.drone2d import Drone2D
 from systems.f1tenth import F1Tenth
 from systems.pubsub import PubSub, PubSubPair
 from systems.quadrotor import Quadrotor
 
-REGISTRY: dict[str, type[System]] = {c.name: c for c in (Drone2D, F1Tenth, Quadrotor, PubSub, PubSubPair)}
+REGISTRY: dict[str, type[System]] = {c.name: c for c in (Drone2D, F1Tenth, Quadrotor, PubSub, PubSubPair, Air3D)}
 
 __all__ = [
-    "REGISTRY", "ControlAffineSystem", "Drone2D", "F1Tenth", "PubSub", "PubSubPair", "Quadrotor", "System",
+    "REGISTRY", "Air3D", "ControlAffineSystem", "Drone2D", "F1Tenth", "PubSub", "PubSubPair", "Quadrotor", "System",
     "get_system", "system_class",
 ]
 

@@ -1,10 +1,14 @@
 """The System base: a dynamical system as data plus a few batched torch functions.
 
-Every method works on tensors of shape ``[..., n]`` (states), ``[..., m]`` (controls) and
-``[..., n]`` (costates), on any device and dtype. Time is the paper's clock: t in [0, T] with
-V(x, T) = l(x). For ``avoid`` problems the controller maximises the value (l > 0 is safe); for
-``reach`` problems it minimises it (l <= 0 is the target). The avoid/reach flips of set membership,
-violations and false positives live here and nowhere else.
+Every method works on tensors of shape ``[..., n]`` (states), ``[..., m]`` (controls), ``[..., k]``
+(disturbances, optional) and ``[..., n]`` (costates), on any device and dtype. Time is the paper's clock:
+t in [0, T] with V(x, T) = l(x). For ``avoid`` problems the controller maximises the value (l > 0 is safe)
+and a disturbance minimises it; for ``reach`` problems the controller minimises it (l <= 0 is the target)
+and a disturbance maximises it. ``reach_avoid`` is a reach problem with an obstacle g (g <= 0 is the
+obstacle): V(x, t) = min_u max_d min_{tau in [t, T]} max(l(x(tau)), max_{s in [t, tau]} -g(x(s))), and
+{V < 0} is the set of states that reach the target within T without touching the obstacle (DeepReach's
+convention); every set flip of ``reach`` applies to it unchanged (see :meth:`System.path_cost`). The
+avoid/reach flips of set membership, violations and false positives live here and nowhere else.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from typing import ClassVar
 
 import torch
 
-MODES = ("avoid", "reach")
+MODES = ("avoid", "reach", "reach_avoid")
 
 
 def _plain(value):
@@ -31,6 +35,7 @@ class System:
     name: ClassVar[str] = "system"
     state_names: tuple[str, ...] = ()
     control_names: tuple[str, ...] = ()
+    disturbance_names: tuple[str, ...] = ()  # none by default: a one-player problem
     mode: str = "avoid"
     horizon: float = 1.0
     angle_dims: tuple[int, ...] = ()  # periodic states, wrapped into [-pi, pi)
@@ -49,9 +54,15 @@ class System:
             raise ValueError(f"system {self.name}: state_bounds must be [{n}, 2], control_bounds [{m}, 2]")
         if bool((sb[:, 1] <= sb[:, 0]).any()) or bool((cb[:, 1] < cb[:, 0]).any()):
             raise ValueError(f"system {self.name}: every box needs low < high")
+        k = len(self.disturbance_names)
+        db = self.disturbance_bounds
+        if tuple(db.shape) != (k, 2) or bool((db[:, 1] < db[:, 0]).any()):
+            raise ValueError(f"system {self.name}: disturbance_bounds must be [{k}, 2] with low <= high")
         vb = self.verify_bounds
         if tuple(vb.shape) != (n, 2) or bool((vb[:, 0] < sb[:, 0]).any() or (vb[:, 1] > sb[:, 1]).any()):
             raise ValueError(f"system {self.name}: verify_bounds must be [{n}, 2] and inside state_bounds")
+        if self.mode == "reach_avoid" and type(self).obstacle is System.obstacle:
+            raise ValueError(f"system {self.name}: a reach_avoid problem needs obstacle(x) (g, negative inside)")
         for i in self.angle_dims:
             if abs(float(sb[i, 0]) + math.pi) > 1e-3 or abs(float(sb[i, 1]) - math.pi) > 1e-3:
                 raise ValueError(f"system {self.name}: the angle {self.state_names[i]!r} needs the range [-pi, pi]")
@@ -78,6 +89,11 @@ class System:
         raise NotImplementedError
 
     @property
+    def disturbance_bounds(self) -> torch.Tensor:
+        """Disturbance box, ``[k, 2]`` (low, high) in float64; ``[0, 2]`` (no disturbance) by default."""
+        return torch.zeros((0, 2), dtype=torch.float64)
+
+    @property
     def state_dim(self) -> int:
         return len(self.state_names)
 
@@ -86,8 +102,13 @@ class System:
         return len(self.control_names)
 
     @property
+    def disturbance_dim(self) -> int:
+        return len(self.disturbance_names)
+
+    @property
     def sign(self) -> float:
-        """+1 when the controller maximises the value (avoid), -1 when it minimises it (reach)."""
+        """+1 when the controller maximises the value (avoid), -1 when it minimises it (reach, reach_avoid);
+        a disturbance does the opposite."""
         return 1.0 if self.mode == "avoid" else -1.0
 
     def params(self) -> dict:
@@ -102,10 +123,13 @@ class System:
         return out
 
     # ---- avoid / reach: which side of a level is the good one -----------------------------
+    # reach_avoid takes every flip of reach: its good set is {V < 0} too, and a rollout's cost is
+    # :meth:`path_cost`, which is <= 0 exactly when the path reached the target and never touched the obstacle
     @property
     def good_set(self) -> str:
-        """What {V > 0} (avoid) or {V < 0} (reach) is called: ``safe`` or ``reachable``."""
-        return "safe" if self.mode == "avoid" else "reachable"
+        """What {V > 0} (avoid) or {V < 0} (reach, reach_avoid) is called: ``safe``, ``reachable`` or
+        ``reach-avoid``."""
+        return {"avoid": "safe", "reach": "reachable"}.get(self.mode, "reach-avoid")
 
     def depth(self, v: torch.Tensor) -> torch.Tensor:
         """V oriented so that larger is deeper inside the good set, for avoid and reach alike."""
@@ -116,7 +140,8 @@ class System:
         return v > level if self.mode == "avoid" else v < level
 
     def is_violation(self, cost: torch.Tensor) -> torch.Tensor:
-        """A rollout's cost min_k l(x_k) failed: avoid, it touched l <= 0; reach, it never reached l <= 0.
+        """A rollout's cost (:meth:`path_cost`) failed: avoid, it touched l <= 0; reach, it never reached l <= 0;
+        reach_avoid, it never reached l <= 0 before touching g < 0.
 
         A non-finite cost (a NaN or diverging rollout) is a violation in both modes.
         """
@@ -129,25 +154,43 @@ class System:
             return (label < 0) & (v >= 0)
         return (label > 0) & (v <= 0)
 
+    def path_cost(self, path: torch.Tensor) -> torch.Tensor:
+        """The cost of states ``[K + 1, ..., n]`` along a path (the sampled value of following it): min_k l(x_k)
+        for avoid and reach; for reach_avoid min_k max(l(x_k), max_{j <= k} -g(x_j)), <= 0 exactly when the
+        path reached the target at some step without touching the obstacle at that step or before."""
+        lx = self.boundary(path)
+        if self.mode != "reach_avoid":
+            return lx.min(0).values
+        return torch.maximum(lx, torch.cummax(-self.obstacle(path), 0).values).min(0).values
+
     # ---- batched functions ----------------------------------------------------------------
-    def dynamics(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """dx/dt = f(x, u)."""
+    def dynamics(self, x: torch.Tensor, u: torch.Tensor, d: torch.Tensor | None = None) -> torch.Tensor:
+        """dx/dt = f(x, u, d) (d: the disturbance, where the system has one; None is d = 0)."""
         raise NotImplementedError
 
     def boundary(self, x: torch.Tensor) -> torch.Tensor:
-        """l(x): negative means failure (avoid) or inside the target (reach)."""
+        """l(x): negative means failure (avoid) or inside the target (reach, reach_avoid)."""
         raise NotImplementedError
 
+    def obstacle(self, x: torch.Tensor) -> torch.Tensor:
+        """g(x) of a reach_avoid problem: negative inside the obstacle."""
+        raise NotImplementedError(f"system {self.name}: a {self.mode} problem has no obstacle g(x)")
+
     def hamiltonian(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-        """max (avoid) or min (reach) over u of <p, f(x, u)>, in closed form."""
+        """max (avoid) or min (reach) over u, then min (avoid) or max (reach) over d, of <p, f(x, u, d)>, in
+        closed form."""
         raise NotImplementedError
 
     def optimal_control(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         """The u that attains :meth:`hamiltonian` (Eq. 6 of the paper)."""
         raise NotImplementedError
 
+    def optimal_disturbance(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """The d that attains :meth:`hamiltonian` against the control, ``[..., k]``."""
+        raise NotImplementedError
+
     def max_abs_dynamics(self, x: torch.Tensor) -> torch.Tensor:
-        """An upper bound of max over u of |f_i(x, u)| per dimension (Lax-Friedrichs dissipation)."""
+        """An upper bound of max over u (and d) of |f_i(x, u, d)| per dimension (Lax-Friedrichs dissipation)."""
         raise NotImplementedError
 
     def control_box(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -155,6 +198,12 @@ class System:
         cb = self.control_bounds.to(x)
         shape = (*x.shape[:-1], self.control_dim)
         return cb[:, 0].expand(shape), cb[:, 1].expand(shape)
+
+    def disturbance_box(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """State-dependent disturbance limits ``(low, high)``, each ``[..., k]``; the static box by default."""
+        db = self.disturbance_bounds.to(x)
+        shape = (*x.shape[:-1], self.disturbance_dim)
+        return db[:, 0].expand(shape), db[:, 1].expand(shape)
 
     def clamp_control(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Clip a control to :meth:`control_box` at state x."""
@@ -240,16 +289,21 @@ class System:
             "control_bounds": self.control_bounds.tolist(),
             "angle_dims": list(self.angle_dims),
             "params": self.params(),
-        }
+        } | ({"disturbance_names": list(self.disturbance_names),
+              "disturbance_bounds": self.disturbance_bounds.tolist()} if self.disturbance_dim else {})
 
 
 class ControlAffineSystem(System):
-    """f(x, u) = f0(x) + G(x) u with a box on u: the Hamiltonian and the optimal control are closed form.
+    """f(x, u, d) = f0(x) + G(x) u + G_d(x) d with boxes on u and d: the Hamiltonian, the optimal control and the
+    optimal disturbance are closed form.
 
-    As in ``hj_reachability``: the optimum of <p, G u> over a box is attained at an extreme point,
-    per control dimension, on the side given by the sign of (G^T p)_j and the problem's direction.
-    A system gives ``f0`` and ``G``; where G is sparse it may also give ``G u`` and ``G^T p`` in
-    closed form (:meth:`control_effect`, :meth:`control_gains`), and everything else follows.
+    As in ``hj_reachability``'s ``ControlAndDisturbanceAffineDynamics``: the optimum of <p, G u> over a box is
+    attained at an extreme point, per control dimension, on the side given by the sign of (G^T p)_j and the
+    problem's direction; the disturbance takes the other direction (avoid: u maximises, d minimises; reach and
+    reach_avoid: the reverse). The game is separable, so max_u min_d = min_d max_u. A system gives ``f0`` and
+    ``G`` (and ``G_d`` with ``disturbance_bounds`` where it has a disturbance); where G is sparse it may also
+    give ``G u`` and ``G^T p`` in closed form (:meth:`control_effect`, :meth:`control_gains`), and everything
+    else follows. Without a disturbance every method computes exactly what it did before disturbances existed.
     """
 
     def open_loop_dynamics(self, x: torch.Tensor) -> torch.Tensor:
@@ -260,6 +314,12 @@ class ControlAffineSystem(System):
         """G(x), ``[..., n, m]``."""
         raise NotImplementedError
 
+    def disturbance_jacobian(self, x: torch.Tensor) -> torch.Tensor:
+        """G_d(x), ``[..., n, k]``; a system with a disturbance gives it (``[..., n, 0]`` without one)."""
+        if self.disturbance_dim:
+            raise NotImplementedError(f"system {self.name}: a disturbance needs disturbance_jacobian(x)")
+        return x.new_zeros((*x.shape, 0))
+
     def control_effect(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """G(x) u, ``[..., n]``."""
         return (self.control_jacobian(x) * u.unsqueeze(-2)).sum(-1)
@@ -268,21 +328,45 @@ class ControlAffineSystem(System):
         """G(x)^T p, ``[..., m]``: the rate at which each control moves <p, f>."""
         return (self.control_jacobian(x) * p.unsqueeze(-1)).sum(-2)
 
-    def dynamics(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        return self.open_loop_dynamics(x) + self.control_effect(x, u)
+    def disturbance_effect(self, x: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        """G_d(x) d, ``[..., n]``."""
+        return (self.disturbance_jacobian(x) * d.unsqueeze(-2)).sum(-1)
+
+    def disturbance_gains(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """G_d(x)^T p, ``[..., k]``: the rate at which each disturbance moves <p, f>."""
+        return (self.disturbance_jacobian(x) * p.unsqueeze(-1)).sum(-2)
+
+    def dynamics(self, x: torch.Tensor, u: torch.Tensor, d: torch.Tensor | None = None) -> torch.Tensor:
+        f = self.open_loop_dynamics(x) + self.control_effect(x, u)
+        return f + self.disturbance_effect(x, d) if d is not None and self.disturbance_dim else f
 
     def optimal_control(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         lo, hi = self.control_box(x)
         return torch.where(self.sign * self.control_gains(x, p) >= 0, hi, lo)
 
+    def optimal_disturbance(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """d* = argmin (avoid) or argmax (reach) over the box of <p, G_d d>: the extreme point against the control."""
+        lo, hi = self.disturbance_box(x)
+        return torch.where(-self.sign * self.disturbance_gains(x, p) >= 0, hi, lo)
+
     def hamiltonian(self, x: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-        """<p, f0(x)> + <G^T p, u*>: the optimum over the box's extreme point."""
+        """<p, f0(x)> + <G^T p, u*> + <G_d^T p, d*>: the optimum over the boxes' extreme points."""
         gains = self.control_gains(x, p)
         lo, hi = self.control_box(x)
         u = torch.where(self.sign * gains >= 0, hi, lo)
-        return (p * self.open_loop_dynamics(x)).sum(-1) + (gains * u).sum(-1)
+        h = (p * self.open_loop_dynamics(x)).sum(-1) + (gains * u).sum(-1)
+        if not self.disturbance_dim:
+            return h
+        dgains = self.disturbance_gains(x, p)
+        dlo, dhi = self.disturbance_box(x)
+        return h + (dgains * torch.where(-self.sign * dgains >= 0, dhi, dlo)).sum(-1)
 
     def max_abs_dynamics(self, x: torch.Tensor) -> torch.Tensor:
         lo, hi = self.control_box(x)
         umax = torch.maximum(lo.abs(), hi.abs()).unsqueeze(-2)  # [..., 1, m]
-        return self.open_loop_dynamics(x).abs() + (self.control_jacobian(x).abs() * umax).sum(-1)
+        bound = self.open_loop_dynamics(x).abs() + (self.control_jacobian(x).abs() * umax).sum(-1)
+        if not self.disturbance_dim:
+            return bound
+        dlo, dhi = self.disturbance_box(x)
+        dmax = torch.maximum(dlo.abs(), dhi.abs()).unsqueeze(-2)  # [..., 1, k]
+        return bound + (self.disturbance_jacobian(x).abs() * dmax).sum(-1)
