@@ -1,0 +1,35 @@
+# A Dubins car (speed 1, |u| <= 1.2) that must reach the disc of radius 0.25 at (0.6, 0) within T = 1.5 s without
+# touching the disc of radius 0.2 at the origin (examples/dubins_reach_avoid.py): a user's own reach-avoid system.
+# Only what differs from the defaults (reachcli/config.py); run from the project root:
+#   reach ground-truth --config examples/dubins_reach_avoid.yaml --profile cpu
+# Only the ground truth is meant for now: the MPC labels and rollouts of the other stages count min l, not the
+# reach-avoid cost (issue 33).
+system: examples.dubins_reach_avoid:DubinsReachAvoid
+
+ground_truth:
+  # x, y, theta; at speed 1 every trajectory from the box stays within [-2.5, 2.5]^2 for T = 1.5, theta periodic
+  grid: [126, 126, 48]    # dx = dy = 0.04
+  domain: [[-2.5, 2.5], [-2.5, 2.5], [-3.1416, 3.1416]]
+  dissipation: local
+verify:
+  slices:
+    heading-0: {theta: 0.0}
+    heading-pi: {theta: 3.1416}
+
+profiles:
+  paper:
+    ground_truth:
+      grid: [251, 251, 96]
+  cpu:
+    ground_truth:
+      grid: [126, 126, 48]
+  smoke:
+    mpc: {num_states: 40, batch_size: 20, samples: 16, iterations: 3}
+    ground_truth: {grid: [26, 26, 12], compile: false}
+    model: {width: 32, hidden_layers: 2}
+    train: {pde_points: 256, data_points: 64, checkpoint_every: 10, log_every: 5}
+    pretrain: {steps: 20}
+    curriculum: {steps: 40}
+    finetune: {steps: 20, num_states: 40, batch_size: 20, dt: 0.02}
+    verify: {epsilon: 0.05, beta: 1.0e-3, dt: 0.02, rounds: 3, volume_samples: 20000, candidate_batch: 5000,
+             max_candidates: 200000, conformal_samples: 2000, conformal_levels: 20}

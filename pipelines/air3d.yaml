@@ -1,0 +1,36 @@
+# DeepReach's Air3D (systems/air3d.py): an evader (control u, |u| <= 3) avoids a pursuer (disturbance d, |d| <= 3),
+# both at 0.75 m/s, in the evader's frame; state (x, y, psi), avoid ||(x, y)|| <= 0.25 over T = 1 s.
+# What differs from the defaults (reachcli/config.py). Only the ground truth is meant for now: the MPC labels and
+# the closed-loop rollouts of the other stages know no disturbance yet (issue 33).
+system: air3d
+
+ground_truth:
+  # x, y, psi. The turn terms (u y, -u x) rotate (x, y) without changing its norm, so d||(x, y)||/dt is the
+  # radial part of (v cos psi - v, v sin psi), at most |(v cos psi - v, v sin psi)| <= 2 v = 1.5: from the box
+  # (||(x, y)|| <= sqrt(2)) every trajectory stays within ||(x, y)|| <= 1.415 + 1.5 = 2.92 over T = 1, so each
+  # of x and y within [-2.92, 2.92], inside the domain; psi periodic
+  grid: [121, 121, 48]    # dx = dy = 0.05, dpsi = 7.5 degrees
+  domain: [[-3.0, 3.0], [-3.0, 3.0], [-3.1416, 3.1416]]
+  dissipation: local      # |dx| <= 1.5 + 3 |y| grows across the domain: a global alpha would blur the box
+verify:
+  slices:
+    psi-0: {psi: 0.0}
+    psi-pi/2: {psi: 1.5708}
+
+profiles:
+  paper:
+    ground_truth:
+      grid: [241, 241, 96]  # dx = dy = 0.025 (a GPU's size)
+  cpu:                      # minutes on a 2-core CPU (compiled)
+    ground_truth:
+      grid: [121, 121, 48]
+  smoke:                    # seconds: for tests
+    mpc: {num_states: 40, batch_size: 20, samples: 16, iterations: 3}
+    ground_truth: {grid: [25, 25, 12], compile: false}
+    model: {width: 32, hidden_layers: 2}
+    train: {pde_points: 256, data_points: 64, checkpoint_every: 10, log_every: 5}
+    pretrain: {steps: 20}
+    curriculum: {steps: 40}
+    finetune: {steps: 20, num_states: 40, batch_size: 20, dt: 0.02}
+    verify: {epsilon: 0.05, beta: 1.0e-3, dt: 0.02, rounds: 3, volume_samples: 20000, candidate_batch: 5000,
+             max_candidates: 200000, conformal_samples: 2000, conformal_levels: 20}
