@@ -278,15 +278,45 @@ class _TwoControls(ControlAffineSystem):
         return 0.6 - x.norm(dim=-1)
 
 
+class _Game(_TwoControls):
+    """_TwoControls with two disturbances (a state-dependent box and G_d, one row of G_d zero everywhere)."""
+
+    name = "two_controls_game"
+    disturbance_names = ("d1", "d2")
+
+    def __init__(self, mode: str = "avoid") -> None:
+        self.mode = mode
+        super().__init__()
+
+    @property
+    def disturbance_bounds(self) -> torch.Tensor:
+        return torch.tensor([[-0.4, 0.6], [-0.3, 0.3]], dtype=torch.float64)
+
+    def disturbance_box(self, x):
+        lo, hi = super().disturbance_box(x)
+        return lo * (1.0 + 0.3 * torch.cos(x[..., 1:2])), hi
+
+    def disturbance_jacobian(self, x):
+        zero = torch.zeros_like(x[..., 0])
+        return torch.stack([torch.stack([zero, zero], -1), torch.stack([1.0 + 0.0 * zero, x[..., 1]], -1)], -2)
+
+    def obstacle(self, x):
+        return (x[..., 0] - 0.9).abs() - 0.2
+
+
 class _OwnHamiltonian(_TwoControls):
     def hamiltonian(self, x, p):
         return ControlAffineSystem.hamiltonian(self, x, p)
 
 
-@pytest.mark.parametrize("case", ["avoid", "reach", "pendulum", "two-controls", "drone2d-local"])
+@pytest.mark.parametrize("case", ["avoid", "reach", "pendulum", "two-controls", "drone2d-local", "game-avoid",
+                                  "game-reach", "game-reach-avoid", "air3d", "dubins-reach-avoid"])
 def test_the_affine_fast_path_equals_the_generic_hamiltonian(case):
-    """The solver's precomputed f0 / G path (the default for control-affine systems) gives the generic
-    Hamiltonian's values, eager: the same numbers up to the order of the sums (1e-12 of max |V| in float64)."""
+    """The solver's precomputed f0 / G (/ G_d) path (the default for control-affine systems) gives the generic
+    Hamiltonian's values, eager: the same numbers up to the order of the sums (1e-12 of max |V| in float64), for
+    games (a disturbance) and reach-avoid problems too."""
+    from systems import get_system
+
     system, grid, domain, kw = {
         "avoid": (DoubleIntegrator("avoid"), [41, 36], DOMAIN, {}),
         "reach": (DoubleIntegrator("reach"), [41, 36], DOMAIN, {}),
@@ -294,6 +324,13 @@ def test_the_affine_fast_path_equals_the_generic_hamiltonian(case):
         "two-controls": (_TwoControls(), [33, 31], [[-1.5, 1.5], [-1.5, 1.5]], {"dissipation": "local"}),
         "drone2d-local": (Drone2D(), [48, 35, 3], [[-13.0, 10.5], [-17.0, 17.0], [0.0, 12.0]],
                           {"dissipation": "local"}),
+        "game-avoid": (_Game("avoid"), [33, 31], [[-1.5, 1.5], [-1.5, 1.5]], {"dissipation": "local"}),
+        "game-reach": (_Game("reach"), [33, 31], [[-1.5, 1.5], [-1.5, 1.5]], {}),
+        "game-reach-avoid": (_Game("reach_avoid"), [33, 31], [[-1.5, 1.5], [-1.5, 1.5]], {"dissipation": "local"}),
+        "air3d": (get_system("air3d"), [21, 21, 12], [[-2.0, 2.0], [-2.0, 2.0], [-3.1416, 3.1416]],
+                  {"dissipation": "local"}),
+        "dubins-reach-avoid": (get_system("examples.dubins_reach_avoid:DubinsReachAvoid"), [21, 21, 12],
+                               [[-1.6, 1.6], [-1.6, 1.6], [-3.1416, 3.1416]], {"dissipation": "local"}),
     }[case]
     cfg = GroundTruthConfig(grid=grid, domain=domain, compile=False, save_every=0.1, **kw)
     g = gt.make_grid(system, cfg, "cpu", torch.float64)
