@@ -27,6 +27,8 @@ CASES = {
     "drone2d": ("pipelines/drone2d.yaml", [40, 35, 3]),
     "dubins3d": ("examples/dubins3d.yaml", [25, 25, 12]),
     "pubsub-pair": ("pipelines/pubsub.yaml", [31, 31]),
+    "air3d": ("pipelines/air3d.yaml", [25, 25, 12]),  # a game: the disturbance's terms compiled too
+    "dubins-reach-avoid": ("examples/dubins_reach_avoid.yaml", [26, 26, 12]),  # the obstacle's max every step
 }
 
 
