@@ -5,6 +5,8 @@
 # Only the ground truth is meant for now: the MPC labels and rollouts of the other stages count min l, not the
 # reach-avoid cost (issue 33).
 system: examples.dubins_reach_avoid:DubinsReachAvoid
+case:                     # how it is run and shown (reachcli/case.py)
+  plot: {x: x, y: y, slices: [all]}
 
 ground_truth:
   # x, y, theta; at speed 1 every trajectory from the box stays within [-2.5, 2.5]^2 for T = 1.5, theta periodic

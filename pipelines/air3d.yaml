@@ -3,6 +3,8 @@
 # What differs from the defaults (reachcli/config.py). Only the ground truth is meant for now: the MPC labels and
 # the closed-loop rollouts of the other stages know no disturbance yet (issue 33).
 system: air3d
+case:                     # how it is run and shown (reachcli/case.py)
+  plot: {x: x, y: y, slices: [all]}
 
 ground_truth:
   # x, y, psi. The turn terms (u y, -u x) rotate (x, y) without changing its norm, so d||(x, y)||/dt is the

@@ -157,3 +157,20 @@ def test_dubins_reach_avoid_policy_reaches_without_touching(dubins_ra):
     assert float(cost.max()) <= 0, (start[cost > 0], cost[cost > 0])
     assert float(s.obstacle(path[:, -1]).min()) > 0  # the state behind the obstacle went around it, not through
     assert float(s.path_cost(run(behind))) > 0
+
+
+def test_the_learning_stages_refuse_a_game_and_a_reach_avoid_problem_in_one_line(tmp_path):
+    """Until the labels, training and rollouts know the opponent and the obstacle, gen-mpc (and training, verify,
+    the filter) say so before any work; the ground truth runs."""
+    from conftest import ROOT
+
+    from reachcli import stages
+    from reachcli.config import load_config
+    from reachcli.errors import ReachError
+
+    for path, what in ((ROOT / "pipelines" / "air3d.yaml", r"a game \(it has a disturbance\)"),
+                       (ROOT / "examples" / "dubins_reach_avoid.yaml", "a reach-avoid problem")):
+        cfg = load_config(path, "smoke")
+        with pytest.raises(ReachError, match=f"gen-mpc: .* is {what}, which only the ground-truth stage handles"):
+            stages.gen_mpc(cfg, tmp_path / "mpc.h5")
+        assert not (tmp_path / "mpc.h5").exists()

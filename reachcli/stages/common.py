@@ -20,6 +20,17 @@ def build_system(config: Config) -> System:
     return system
 
 
+def one_player(system: System, stage: str) -> System:
+    """The stages that learn and check a value (labels, training, verify, the filter) know neither a disturbance nor
+    an obstacle yet (issue 33): they refuse such a system in one line, before any work; ground-truth solves both."""
+    what = ("a game (it has a disturbance)" if system.disturbance_dim else
+            "a reach-avoid problem" if system.mode == "reach_avoid" else None)
+    if what is not None:
+        raise ReachError(f"{stage}: {system.name} is {what}, which only the ground-truth stage handles so far "
+                         "(its MPC labels, training and rollouts count neither the opponent nor the obstacle)")
+    return system
+
+
 def resolve_device(name: str) -> torch.device:
     """``cpu`` or ``cuda[:i]``; asking for CUDA where there is none is a clear error."""
     if name.startswith("cuda") and not torch.cuda.is_available():

@@ -25,7 +25,7 @@ from reachcli.errors import ArgumentError, ReachError
 from reachcli.load import load_value_function
 from reachcli.rollout import clip_to_box, step
 from reachcli.safety_filter import MPCFilter, SafetyFilter
-from reachcli.stages.common import build_system, resolve_device
+from reachcli.stages.common import build_system, one_player, resolve_device
 from reachcli.stages.evaluate import read_report, same_system
 from reachcli.verify import epsilon_bound
 from systems.base import System
@@ -261,7 +261,7 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
     """Race the system's nominal controller through each filter from start states in the verified set (see
     :func:`choose_start_states`), the filters keeping V above :func:`filter_level`; write the report ``out`` (JSON)
     and the trajectories ``out.with_suffix('.png')``. ``dt`` defaults to ``filter.dt``."""
-    system, device = build_system(config), resolve_device(config.device)
+    system, device = one_player(build_system(config), "filter"), resolve_device(config.device)
     filters = list(dict.fromkeys(filters.split(",") if isinstance(filters, str) else filters))
     bad = [f for f in filters if f not in FILTERS]
     if not filters or bad:
