@@ -1,12 +1,14 @@
 """Two artifact folders, file by file, bit for bit: the proof that a refactor changed no number.
 
-    .venv/bin/python benchmarks/compare_artifacts.py BEFORE_DIR AFTER_DIR
+    .venv/bin/python benchmarks/compare_artifacts.py BEFORE_DIR AFTER_DIR [--new-config-keys mpc.k,verify.k]
 
 Every file under BEFORE_DIR must exist under AFTER_DIR (and the reverse) and hold the same numbers: HDF5 datasets and
 attributes, torch checkpoints (tensors with ``torch.equal``, everything else by value), JSON reports and JSONL metrics
 (by value), anything else byte for byte (plots: PNG bytes, only reported, since matplotlib embeds nothing volatile but
 fonts may differ). Provenance that differs by construction is left out: wall times (``seconds``, ``*_per_s``,
-``latency*``), ``created``, ``commit``, ``trained_commit``, paths of the run folder. Exit 1 on any difference.
+``latency*``), ``created``, ``commit``, ``trained_commit``, paths of the run folder. With ``--new-config-keys``, a
+change that adds config keys (at their defaults) is checked for numbers alone: those keys are dropped from every
+stored ``config`` and the digests of configs (``*digest``) are left out. Exit 1 on any difference.
 """
 
 from __future__ import annotations
@@ -28,9 +30,29 @@ def volatile(key: str) -> bool:
     return key in VOLATILE or key.endswith(VOLATILE_SUFFIXES) or key.startswith("latency")
 
 
+NEW_KEYS: list[list[str]] = []  # --new-config-keys, as paths in a config
+
+
+def _drop(config: dict) -> dict:
+    """A stored config without the keys a change added."""
+    import copy
+
+    config = copy.deepcopy(config)
+    for path in NEW_KEYS:
+        node = config
+        for k in path[:-1]:
+            node = node.get(k) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(path[-1], None)
+    return config
+
+
 def clean(obj, roots: tuple[str, str]):
     """A report without its volatile keys, its run folder written as ``<run>``."""
     if isinstance(obj, dict):
+        if NEW_KEYS:
+            obj = {k: _drop(v) if k == "config" and isinstance(v, dict) else v for k, v in obj.items()
+                   if not str(k).endswith("digest")}
         return {k: clean(v, roots) for k, v in obj.items() if not volatile(str(k))}
     if isinstance(obj, (list, tuple)):
         return [clean(v, roots) for v in obj]
@@ -139,10 +161,15 @@ def _where(a, b, path: str = "") -> str:
 
 
 def main() -> int:
-    if len(sys.argv) != 3:
+    args = sys.argv[1:]
+    if "--new-config-keys" in args:
+        i = args.index("--new-config-keys")
+        NEW_KEYS.extend(k.split(".") for k in args[i + 1].split(",") if k)
+        args = args[:i] + args[i + 2:]
+    if len(args) != 2:
         print(__doc__.strip().splitlines()[2].strip(), file=sys.stderr)
         return 2
-    before, after = Path(sys.argv[1]), Path(sys.argv[2])
+    before, after = Path(args[0]), Path(args[1])
     for d in (before, after):
         if not d.is_dir():
             print(f"compare_artifacts: {d}: no such folder", file=sys.stderr)

@@ -3,6 +3,7 @@
 #
 #   benchmarks/equivalence.sh --before REV [--cases "drone2d quadrotor pubsub dubins3d f1tenth"]
 #                             [--extra "drone2d-compare drone2d-ablation"] [--slurm "drone2d"] [--keep]
+#                             [--new-config-keys mpc.k,verify.k]   (a change that adds config keys: numbers alone)
 #
 # Each side runs in a worktree of its own (the working tree's side is `git stash create`'s snapshot of the tracked
 # files, or HEAD when clean: untracked files are not in it), one thread, `make PROFILE=smoke` for every case (with
@@ -17,6 +18,7 @@ before=""
 cases="drone2d quadrotor pubsub dubins3d f1tenth"
 extra="drone2d-compare drone2d-ablation"
 slurm="drone2d"
+newkeys=""
 keep=0
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -24,6 +26,7 @@ while [ $# -gt 0 ]; do
     --cases) cases="$2"; shift 2 ;;
     --extra) extra="$2"; shift 2 ;;
     --slurm) slurm="$2"; shift 2 ;;
+    --new-config-keys) newkeys="$2"; shift 2 ;;
     --keep) keep=1; shift ;;
     *) echo "equivalence.sh: unknown argument $1 (see the header)" >&2; exit 2 ;;
   esac
@@ -67,9 +70,12 @@ for side in before after; do
   done
 done
 rc=0
-.venv/bin/python benchmarks/compare_artifacts.py "$work/before/artifacts" "$work/after/artifacts" || rc=1
+keys=()
+[ -n "$newkeys" ] && keys=(--new-config-keys "$newkeys")
+.venv/bin/python benchmarks/compare_artifacts.py "$work/before/artifacts" "$work/after/artifacts" ${keys[@]+"${keys[@]}"} || rc=1
 if [ -n "$slurm" ]; then
   echo "== the slurm dry runs"
-  .venv/bin/python benchmarks/compare_artifacts.py "$work/before-slurm/artifacts" "$work/after-slurm/artifacts" || rc=1
+  .venv/bin/python benchmarks/compare_artifacts.py "$work/before-slurm/artifacts" "$work/after-slurm/artifacts" \
+    ${keys[@]+"${keys[@]}"} || rc=1
 fi
 exit $rc

@@ -39,3 +39,22 @@ def test_a_one_ulp_change_anywhere_is_found(tmp_path):
     assert ca.compare(tmp_path / "a", tmp_path / "c") == ["differs: model.pt at /model/w"]
     (tmp_path / "c" / "extra.json").write_text("{}")
     assert "only after: extra.json" in ca.compare(tmp_path / "a", tmp_path / "c")
+
+
+def test_new_config_keys_are_left_out_only_when_named_and_numbers_still_count(tmp_path, monkeypatch):
+    """A change that adds a config key at its default: with --new-config-keys its stored configs and digests match,
+    a one-ulp change of a number is still found; without it the config difference is reported; the machinery's
+    stamps and a markdown table's time column never count."""
+    for name, extra in (("a", {}), ("b", {"mpc": {"k": 4}})):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "r.json").write_text(json.dumps({"config": {"mpc": {"s": 1, **extra.get("mpc", {})}}, "delta": 0.5,
+                                              "config_digest": name}))
+        (d / ".graph").mkdir()
+        (d / ".graph" / "verify.json").write_text(name)
+        (d / "t.md").write_text(f"| method | MSE | train s |\n|---|---|---|\n| x | 0.1 | {len(name) * 7} |\n")
+    assert ca.compare(tmp_path / "a", tmp_path / "b") == ["differs: r.json at /config/mpc/k"]
+    monkeypatch.setattr(ca, "NEW_KEYS", [["mpc", "k"]])
+    assert ca.compare(tmp_path / "a", tmp_path / "b") == []
+    (tmp_path / "b" / "r.json").write_text(json.dumps({"config": {"mpc": {"s": 1, "k": 4}}, "delta": 0.5000001}))
+    assert ca.compare(tmp_path / "a", tmp_path / "b") == ["differs: r.json at /delta"]
