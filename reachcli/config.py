@@ -58,6 +58,10 @@ class MPCConfig:
     horizon_sampling: Literal["per_batch", "per_state"] = "per_batch"  # per_batch: the reference's (first batch full)
     warm_start_fraction: Fraction = 0.4  # share of R spent on the effective horizon with a terminal V
     chunk_states: PosInt = 1000  # memory chunk of states within a batch
+    # games only (a system with a disturbance), before a value exists: each control sample is scored by its worst
+    # cost over this many random disturbance sequences per state (box corners, switching on 4 blocks); refinement
+    # plays the learned value's d* instead. Costs K times the rollouts of a one-player MPC.
+    disturbance_samples: PosInt = 4
 
 
 @dataclass

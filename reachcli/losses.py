@@ -19,8 +19,17 @@ def data_loss(v: torch.Tensor, target: torch.Tensor, kind: str = "l1") -> torch.
 
 def pde_residual(system: System, x: torch.Tensor, v: torch.Tensor, dvdt: torch.Tensor,
                  dvdx: torch.Tensor) -> torch.Tensor:
-    """Eq. 10 in the paper's clock: min(dV/dt + H(x, grad V), l(x) - V), for avoid and reach alike."""
-    return torch.minimum(dvdt + system.hamiltonian(x, dvdx), system.boundary(x) - v)
+    """Eq. 10 in the paper's clock: min(dV/dt + H(x, grad V), l(x) - V), for avoid and reach alike; H is the
+    game Hamiltonian where the system has a disturbance (``system.hamiltonian`` optimises both players).
+
+    reach_avoid takes DeepReach's ``brat_hjivi`` form (Fisac et al. 2015) with both sets enforced:
+    max(min(dV/dt + H, l - V), -g - V), zero where V is the reach-avoid value (V <= l where the target
+    ends the game, V >= -g everywhere, equality with -g on the obstacle).
+    """
+    res = torch.minimum(dvdt + system.hamiltonian(x, dvdx), system.boundary(x) - v)
+    if system.mode != "reach_avoid":
+        return res
+    return torch.maximum(res, -system.obstacle(x) - v)
 
 
 def pde_loss(residual: torch.Tensor) -> torch.Tensor:

@@ -227,12 +227,12 @@ class ValueNetwork(nn.Module):
         return torch.cat([(self.horizon - t).unsqueeze(-1), *state_features(self, x)], -1)
 
     def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """V_theta(t, x) = l(x) + (T - t) s NN: exactly l at t = T."""
+        """V_theta(t, x) = V(x, T) + (T - t) s NN: exactly the terminal value (l; reach_avoid: max(l, -g)) at T."""
         if torch.is_grad_enabled():
             out = self.net(self.features(t, x)).squeeze(-1)
         else:  # inference: the same sums, without a separate pass for omega and the bias
             out = _sine_value(self.net, self.features(t, x))
-        return self.system.boundary(x) + (self.horizon - t) * self.cfg.output_scale * out
+        return self.system.terminal_value(x) + (self.horizon - t) * self.cfg.output_scale * out
 
     def value_and_grads(self, t: torch.Tensor, x: torch.Tensor, create_graph: bool = True):
         """V, dV/dt and grad_x V, the network's input gradient written out as ordinary tensor operations.
@@ -283,10 +283,11 @@ class ValueNetwork(nn.Module):
         return v, dvdt, dvdx
 
     def _boundary_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """l(x) and its gradient (autograd through the system's l; constant in theta)."""
+        """The terminal value (l(x); max(l, -g) for reach_avoid) and its gradient (autograd through the system's
+        functions; constant in theta)."""
         with torch.enable_grad():
             xg = x.detach().requires_grad_(True)
-            lx = self.system.boundary(xg)
+            lx = self.system.terminal_value(xg)
             (grad,) = torch.autograd.grad(lx.sum(), xg)
         return lx.detach(), grad
 

@@ -48,6 +48,13 @@ class ValueFunction:
         p = self.gradient(t, x)
         return self.system.optimal_control(x.to(p.dtype), p)
 
+    def disturbance(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """A game's worst disturbance against this value: d* = ``optimal_disturbance(x, grad V)`` (min over d of
+        <grad V, f> for avoid, max for reach), ``[B, k]``: the opponent MADR rolls out against."""
+        x = torch.as_tensor(x, device=self.device)
+        p = self.gradient(t, x)
+        return self.system.optimal_disturbance(x.to(p.dtype), p)
+
     def _check(self, t: torch.Tensor, x: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
         t = torch.as_tensor(t, device=self.device).reshape(-1)
         x = torch.as_tensor(x, device=self.device)
@@ -171,6 +178,10 @@ class NetworkValueFunction(ValueFunction):
     def safe_control(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Eq. 6 from the network's gradient, chunk by chunk (the base class's result, in fewer passes)."""
         return self._chunks(self._control, t, x)
+
+    def disturbance(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """The worst disturbance against the network (the base class's d*), chunk by chunk from the gradient."""
+        return self._chunks(lambda a, b: self.system.optimal_disturbance(b, self.model.input_gradient(a, b)), t, x)
 
     def policy_stepper(self, dt: float, method: str, work: int):
         """``step(t, x)``: one step of the safe policy (as :func:`reachcli.rollout.policy_step`) as a

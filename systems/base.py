@@ -163,6 +163,13 @@ class System:
             return lx.min(0).values
         return torch.maximum(lx, torch.cummax(-self.obstacle(path), 0).values).min(0).values
 
+    def terminal_value(self, x: torch.Tensor) -> torch.Tensor:
+        """V(x, T): l(x) for avoid and reach (the same tensor :meth:`boundary` returns), max(l, -g) for
+        reach_avoid (a state inside the obstacle has failed even on the target)."""
+        if self.mode != "reach_avoid":
+            return self.boundary(x)
+        return torch.maximum(self.boundary(x), -self.obstacle(x))
+
     # ---- batched functions ----------------------------------------------------------------
     def dynamics(self, x: torch.Tensor, u: torch.Tensor, d: torch.Tensor | None = None) -> torch.Tensor:
         """dx/dt = f(x, u, d) (d: the disturbance, where the system has one; None is d = 0)."""

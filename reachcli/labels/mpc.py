@@ -14,6 +14,17 @@ drone2d and the quadrotor (Euler, no terminal cost) pick their samples with a fu
 noise draw per call (``_FusedSampler``: each state still gets fresh i.i.d. perturbations at every
 iteration); every other case runs the generic iteration. Either way the labels and trajectories come
 from the generic rollout of the chosen controls.
+
+Games and reach-avoid. A reach_avoid label is the path cost (:meth:`System.path_cost`). A game's control is
+optimised against an opponent: before a value exists (gen-mpc), the worst of ``mpc.disturbance_samples`` = K
+random disturbance sequences (:func:`reachcli.rollout.sample_disturbances`, drawn once per state and kept for
+all R iterations), each control sample scored by its worst cost over the K; once a value exists (refinement),
+the learned value's d* = ``optimal_disturbance(x, grad V)`` as a feedback opponent (as MADR does). The label
+is the chosen control's cost against that opponent and the stored trajectory the path it played against (the
+worst of the K). What the labels bound: one-player avoid labels are costs of a feasible control, so lower
+bounds of V (reach and reach_avoid: upper bounds); a game's label is the cost of a control against a few (or
+one learned) opponents, not the worst one, so it can pass V (by how much is measured in tests/test_games.py).
+The fused rollouts are one-player only.
 """
 
 from __future__ import annotations
@@ -33,7 +44,16 @@ from reachcli.artifacts import concat_padded
 from reachcli.config import MPCConfig
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.rng import batch_generator
-from reachcli.rollout import clip_to_box, rollout_trajectory, step
+from reachcli.rollout import (
+    Disturbance,
+    PathCost,
+    clip_to_box,
+    learned_disturbance,
+    rollout_trajectory,
+    sample_disturbances,
+    sequence_disturbance,
+    step,
+)
 from systems.base import System
 
 INF = float("inf")
@@ -48,14 +68,16 @@ def rollout_cost(
     dt: float,
     terminal: Callable[[torch.Tensor], torch.Tensor] | None = None,
     method: str = "euler",
+    disturbance: Disturbance | None = None,
 ) -> torch.Tensor:
-    """Cost ``min_{h <= k} l(x_h)`` of time-major control sequences ``[H, ..., m]`` from ``x0 [..., n]``.
+    """Cost ``min_{h <= k} l(x_h)`` (the path cost, :class:`reachcli.rollout.PathCost`) of time-major control
+    sequences ``[H, ..., m]`` from ``x0 [..., n]`` against the opponent ``disturbance(h, x)`` (none by default).
 
     ``steps [...]`` is each sequence's own horizon k <= H (later controls are ignored). With
     ``terminal``, the cost is also min-ed with ``terminal(x_k)``.
     """
     x = x0
-    cost = system.boundary(x0)
+    acc = PathCost(system, x0)
     x_end = x0
     k_min = int(steps.min())
     clamp = system.state_dependent_controls
@@ -63,16 +85,13 @@ def rollout_cost(
         u = controls[h]
         if clamp:
             u = system.clamp_control(x, u)
-        x = step(system, x, u, dt, method)
-        if h < k_min:
-            cost = torch.minimum(cost, system.boundary(x))
-        else:
-            cost = torch.where(steps > h, torch.minimum(cost, system.boundary(x)), cost)
+        x = step(system, x, u, dt, method, None if disturbance is None else disturbance(h, x))
+        acc.add(x, None if h < k_min else steps > h)
         if terminal is not None and h + 1 >= k_min:
             x_end = torch.where((steps == h + 1).unsqueeze(-1), x, x_end)
     if terminal is not None:
-        cost = torch.minimum(cost, terminal(x_end))
-    return cost
+        return acc.end(terminal(x_end))
+    return acc.cost
 
 
 class NoiseSource:
@@ -157,6 +176,8 @@ def _fused_rollout(system: System, cfg: MPCConfig, terminal) -> Callable | None:
     the class that defines it also defines the dynamics and l in use (a subclass that changes either
     without its own fused rollout takes the generic iteration)."""
     if not _FUSED or terminal is not None or cfg.integrator != "euler" or type(system) in _FUSED_BROKEN:
+        return None
+    if system.disturbance_dim or system.mode == "reach_avoid":  # one-player min l only
         return None
     cls = type(system)
     owner = next(c for c in cls.__mro__ if "mpc_fused_costs" in c.__dict__)
@@ -245,8 +266,13 @@ def optimize(
     generator: torch.Generator,
     terminal: Callable[[torch.Tensor], torch.Tensor] | None = None,
     history: list | None = None,
+    opponents: torch.Tensor | None = None,
+    disturbance: Disturbance | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """R sampling iterations from ``nominal [B, H, m]``; the best sequence ``[B, H, m]`` and its cost."""
+    """R sampling iterations from ``nominal [B, H, m]``; the best sequence ``[B, H, m]`` and its cost.
+
+    A game's opponent: ``opponents [H, B, K, k]`` (each sample's cost is its worst over the K sequences) or a
+    feedback ``disturbance(h, x)`` on states ``[B, N, n]``; neither, no disturbance."""
     b, h, m = nominal.shape
     s = system.sign
     cb = system.control_bounds.to(nominal)
@@ -274,7 +300,10 @@ def optimize(
                 sampler, u = None, None
         if u is None:
             u = perturb(nom, cfg, std, lo, hi, noise)
-            j = rollout_cost(system, xs, u, ks, cfg.dt, term, cfg.integrator)
+            if opponents is None:
+                j = rollout_cost(system, xs, u, ks, cfg.dt, term, cfg.integrator, disturbance)
+            else:
+                j = _worst_cost(system, xs, u, ks, cfg, term, opponents)
         j_top, idx = (s * j).max(1)
         j_top = s * j_top
         if sampler is not None:  # u is a view of [H, m, B, N]: gather along N there
@@ -292,6 +321,18 @@ def optimize(
         if history is not None:
             history.append(best_j.clone())
     return best_u.transpose(0, 1).contiguous(), best_j
+
+
+def _worst_cost(system: System, xs: torch.Tensor, u: torch.Tensor, ks: torch.Tensor, cfg: MPCConfig, term,
+                opponents: torch.Tensor) -> torch.Tensor:
+    """Costs ``[B, N]`` of samples ``u [H, B, N, m]`` from ``xs [B, N, n]``, each the worst over the opponents
+    ``[H, B, K, k]`` (min for avoid, max for reach: the disturbance plays against the control)."""
+    k = opponents.shape[2]
+    x3 = xs.unsqueeze(2).expand(*xs.shape[:2], k, xs.shape[-1])
+    seq = opponents.unsqueeze(2)  # [H, B, 1, K, k]
+    j = rollout_cost(system, x3, u.unsqueeze(3), ks.unsqueeze(-1).expand(*ks.shape, k), cfg.dt, term,
+                     cfg.integrator, sequence_disturbance(system, seq))
+    return -system.sign * (-system.sign * j).max(-1).values
 
 
 def noise_std(system: System, cfg: MPCConfig) -> list[float]:
@@ -345,6 +386,14 @@ def solve_batch(
     iters_full = cfg.iterations
     switch = None
     policy = None
+    game = system.disturbance_dim > 0
+    opponents = feedback = feedback_1 = None  # the sampled opponents, the learned one on [B, N, n] and on [B, n]
+    if game and value_fn is None:
+        opponents = sample_disturbances(system, (x0.shape[0], cfg.disturbance_samples), h_max, generator,
+                                        x0.device, x0.dtype)
+    elif game:
+        feedback = learned_disturbance(system, value_fn, t0.unsqueeze(1), dt)
+        feedback_1 = learned_disturbance(system, value_fn, t0, dt)
     if value_fn is not None:
         if t_switch is None:
             raise ValueError("a value function needs t_switch, the time where it takes over")
@@ -361,18 +410,55 @@ def solve_batch(
                 return value_fn.value(te, clip_to_box(system, xe)).to(xe.dtype)
 
             nominal, _ = optimize(system, x0, switch, nominal[:, : int(switch.max()) or 1], cfg, warm,
-                                  generator, terminal)
+                                  generator, terminal, disturbance=feedback)
             nominal = torch.cat([nominal, nominal_controls(system, cfg, x0, h_max)[:, nominal.shape[1]:]], 1)
         # continue the nominal with the learned policy from the switch step on
-        _, nominal = rollout_trajectory(system, x0, nominal, steps, dt, policy, t0, switch, cfg.integrator)
+        _, nominal = rollout_trajectory(system, x0, nominal, steps, dt, policy, t0, switch, cfg.integrator,
+                                        feedback_1)
         nominal = torch.nan_to_num(nominal, nan=0.0)
-    best_u, _ = optimize(system, x0, steps, nominal, cfg, iters_full, generator, history=history)
-    traj_x, traj_u = rollout_trajectory(system, x0, best_u, steps, dt, method=cfg.integrator)
-    lx = system.boundary(torch.nan_to_num(traj_x, nan=0.0))
-    idx = torch.arange(h_max + 1, device=x0.device)
-    lx = torch.where(idx[None, :] <= steps[:, None], lx, INF)
-    v = lx.min(1).values
+    best_u, _ = optimize(system, x0, steps, nominal, cfg, iters_full, generator, history=history,
+                         opponents=opponents, disturbance=feedback)
+    if opponents is not None:
+        traj_x, traj_u = _worst_trajectory(system, x0, best_u, steps, cfg, opponents)
+    else:
+        traj_x, traj_u = rollout_trajectory(system, x0, best_u, steps, dt, method=cfg.integrator,
+                                            disturbance=feedback_1)
+    if system.mode == "reach_avoid":
+        v = masked_path_cost(system, traj_x, steps)
+    else:
+        lx = system.boundary(torch.nan_to_num(traj_x, nan=0.0))
+        idx = torch.arange(h_max + 1, device=x0.device)
+        lx = torch.where(idx[None, :] <= steps[:, None], lx, INF)
+        v = lx.min(1).values
     return MPCBatch(t0=t0, x0=x0, v=v, traj_x=traj_x, traj_u=traj_u)
+
+
+def masked_path_cost(system: System, traj_x: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+    """:meth:`System.path_cost` of NaN-padded trajectories ``[B, H + 1, n]``, each up to its own ``steps``."""
+    valid = torch.arange(traj_x.shape[1], device=traj_x.device)[None, :] <= steps[:, None]
+    x = torch.nan_to_num(traj_x, nan=0.0)
+    lx = torch.where(valid, system.boundary(x), INF)
+    if system.mode != "reach_avoid":
+        return lx.min(1).values
+    g = torch.cummax(torch.where(valid, -system.obstacle(x), -INF), 1).values
+    return torch.maximum(lx, g).min(1).values
+
+
+def _worst_trajectory(system: System, x0: torch.Tensor, best_u: torch.Tensor, steps: torch.Tensor,
+                      cfg: MPCConfig, opponents: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The chosen controls ``[B, H, m]`` played against each of the K opponents ``[H, B, K, k]``: the path
+    ``[B, H + 1, n]`` (and controls) against the one that makes its cost worst."""
+    b, k = x0.shape[0], opponents.shape[2]
+    xk = x0.unsqueeze(1).expand(b, k, x0.shape[-1]).reshape(b * k, -1)
+    uk = best_u.unsqueeze(1).expand(b, k, *best_u.shape[1:]).reshape(b * k, *best_u.shape[1:])
+    sk = steps.unsqueeze(1).expand(b, k).reshape(-1)
+    seq = opponents.reshape(opponents.shape[0], b * k, -1)
+    tx, tu = rollout_trajectory(system, xk, uk, sk, cfg.dt, method=cfg.integrator,
+                                disturbance=sequence_disturbance(system, seq))
+    cost = masked_path_cost(system, tx, sk).reshape(b, k)
+    worst = (-system.sign * cost).argmax(1)
+    rows = torch.arange(b, device=x0.device) * k + worst
+    return tx[rows], tu[rows]
 
 
 # ---- a whole label set, by batches (the unit of sharding) ------------------------------------
@@ -411,6 +497,9 @@ def check_memory(system: System, cfg: MPCConfig, device: torch.device, horizon: 
     t_gen = horizon if horizon is not None else (cfg.horizon if cfg.horizon is not None else system.horizon)
     h = max(1, int(math.ceil(t_gen / cfg.dt - 1e-6)))
     need = h * min(cfg.batch_size, cfg.chunk_states, cfg.num_states) * cfg.samples * system.control_dim * 4
+    if system.disturbance_dim:  # a game also holds each step's states and costs against the K opponents
+        need += (min(cfg.batch_size, cfg.chunk_states, cfg.num_states) * cfg.samples * cfg.disturbance_samples
+                 * (system.state_dim + 1) * 4)
     memory.check(need, torch.device(device), f"the MPC ({h} steps x {min(cfg.batch_size, cfg.chunk_states)} states "
                  f"x {cfg.samples:,} samples x {system.control_dim} controls)",
                  "lower mpc.samples, mpc.chunk_states or mpc.batch_size")
