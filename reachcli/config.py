@@ -187,6 +187,9 @@ class VerifyConfig:
     conformal_samples: PosInt = 300_000
     conformal_levels: PosInt = 100
     chunk: PosInt = 100_000  # states per rollout chunk
+    # games only: besides the learned value's d*, each sampled state is also rolled out against this many random
+    # disturbance sequences (box corners, switching on 4 blocks); a violation if any opponent breaks it; 0: d* only
+    disturbance_samples: Annotated[int, Range(ge=0)] = 4
     slices: dict[str, dict[str, float | str]] = field(default_factory=dict)  # name -> {state: value or state}
 
     def check(self, prefix: str) -> None:

@@ -9,6 +9,11 @@ smallest delta whose eps meets the requested one. Both bound P(violation | x in 
 
 The outcome is a :class:`Verified` set: ``level`` (S_delta for a number delta), ``whole_box`` (no
 rollout of the box failed) or ``empty`` (no level is safe enough).
+
+A game's state is rolled out against each opponent of :func:`opponents` (the learned value's d*, then
+``verify.disturbance_samples`` random disturbance sequences) and violates if any of them breaks it: the
+guarantee holds against those opponents, not every disturbance. A reach_avoid rollout violates when its path
+cost is > 0 (the target not reached before the obstacle is touched).
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import torch
 from reachcli import distributed, slices
 from reachcli.config import VerifyConfig, scenario_count
 from reachcli.rng import batch_generator, stream_seed
-from reachcli.rollout import rollout_costs
+from reachcli.rollout import learned_disturbance, rollout_costs, sample_disturbances, sequence_disturbance, steps_to_end
 from systems.base import System
 
 SETS = ("level", "whole_box", "empty")
@@ -123,10 +128,43 @@ def _gathered(pieces: list[torch.Tensor], device) -> list[torch.Tensor]:
 
 
 # ---- rollouts and sampling ------------------------------------------------------------------------
-def violations(system: System, vf, x: torch.Tensor, cfg: VerifyConfig) -> torch.Tensor:
-    """Which states' safe-policy rollouts over [0, T] fail (non-finite rollouts included). Under torchrun each
-    rank rolls out whole chunks of ``verify.chunk`` states (the batches one process makes) and they are gathered."""
+OPPONENT_KEY = 7000  # the random streams of the sampled opponents: one per (sample, chunk of states)
+
+
+def opponents(system: System, cfg: VerifyConfig) -> list[str]:
+    """The opponents each rollout plays (what the guarantee holds against): ``[]`` without a disturbance, else
+    ``learned`` (d* of the learned value) and ``sampled:K`` for K random sequences."""
+    if not system.disturbance_dim:
+        return []
+    return ["learned", *([f"sampled:{cfg.disturbance_samples}"] if cfg.disturbance_samples else [])]
+
+
+def _game_violations(system: System, vf, x: torch.Tensor, cfg: VerifyConfig, chunk: int, seed: int) -> torch.Tensor:
+    """Chunk ``chunk``'s violations against every opponent: the learned d*, then each sampled sequence (a random
+    stream per sample and chunk, so the draws do not depend on the ranks)."""
+    dt = cfg.dt
+    bad = system.is_violation(rollout_costs(system, vf, x, dt, cfg.chunk, cfg.integrator,
+                                            lambda xc, _: learned_disturbance(system, vf, 0.0, dt)))
+    n_steps = steps_to_end(float(system.horizon), 0.0, dt)
+    for k in range(cfg.disturbance_samples):
+        g = batch_generator(stream_seed(seed, OPPONENT_KEY + k), chunk, x.device)
+        seq = sample_disturbances(system, (x.shape[0],), n_steps, g, x.device, x.dtype)
+        bad |= system.is_violation(rollout_costs(system, vf, x, dt, cfg.chunk, cfg.integrator,
+                                                 lambda xc, i, seq=seq: sequence_disturbance(system,
+                                                                                            seq[:, i:i + xc.shape[0]])))
+    return bad
+
+
+def violations(system: System, vf, x: torch.Tensor, cfg: VerifyConfig, seed: int = 0) -> torch.Tensor:
+    """Which states' safe-policy rollouts over [0, T] fail (non-finite rollouts included); a game's, against any
+    of its :func:`opponents`. Under torchrun each rank rolls out whole chunks of ``verify.chunk`` states (the
+    batches one process makes) and they are gathered."""
     nc = -(-x.shape[0] // cfg.chunk)
+    if system.disturbance_dim:
+        mine = [_game_violations(system, vf, x[i * cfg.chunk:(i + 1) * cfg.chunk], cfg, i, seed)
+                for i in distributed.mine(nc)]
+        out = _gathered(mine, x.device)
+        return torch.cat(out) if out else torch.zeros(0, dtype=torch.bool, device=x.device)
     mine = [system.is_violation(rollout_costs(system, vf, x[i * cfg.chunk:(i + 1) * cfg.chunk], cfg.dt, cfg.chunk,
                                               cfg.integrator)) for i in distributed.mine(nc)]
     out = _gathered(mine, x.device)
@@ -258,7 +296,7 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
             log(f"round {r + 1}: fewer than {n:,} states {side} {where} in {drawn:,} draws: the verified set is empty")
             break
         v = vf.value(torch.zeros(n, device=device), x)
-        bad = violations(system, vf, x, cfg)
+        bad = violations(system, vf, x, cfg, stream_seed(as_streams(g, device).seed, 100 + r))
         nv = int(bad.sum())
         sec = time.perf_counter() - t0
         if r == 0:
@@ -286,7 +324,7 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
         if x is None:
             recheck = {"samples": 0, "drawn": drawn, "violations": None}
         else:
-            nv = int(violations(system, vf, x, cfg).sum())
+            nv = int(violations(system, vf, x, cfg, stream_seed(as_streams(g, device).seed, 99)).sum())
             recheck = {"samples": n, "drawn": drawn, "violations": nv, "seconds": time.perf_counter() - t0,
                        "epsilon_bound": epsilon_bound(nv, n, cfg.beta)}
             log(f"re-check: {nv} violations among {n:,} fresh rollouts of the verified set")
@@ -311,7 +349,7 @@ def conformal(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device,
     grid = candidate_levels(system, vf, cfg.conformal_levels, cfg, g, device)  # before the judged samples
     x = uniform_states(system, n, as_streams(g, device), 98, cfg.candidate_batch, range(-(-n // cfg.candidate_batch)))
     v = vf.value(torch.zeros(n, device=device), x)
-    bad = violations(system, vf, x, cfg)
+    bad = violations(system, vf, x, cfg, stream_seed(as_streams(g, device).seed, 98))
     sec = time.perf_counter() - t0
     curve = conformal_curve(system, v, bad, grid, cfg.beta)
     verified = choose(curve, cfg.epsilon)

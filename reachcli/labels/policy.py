@@ -19,14 +19,15 @@ from reachcli.errors import ReachError
 from reachcli.labels import mpc
 from reachcli.labels.bootstrap import bootstrap_labels
 from reachcli.rng import batch_generator, stream_seed
-from reachcli.rollout import rollout_trajectory
+from reachcli.rollout import learned_disturbance, rollout_trajectory
 from systems.base import System
 
 
 def refinement_labels(config: Config, system: System, vf, t_switch: float, index: int, device,
                       parents: list) -> LabelSet:
     """MPC labels over [t_switch - H_R, T] guided by a learned V, bootstrapped (refinement ``index``); under
-    torchrun the MPC batches are split over the ranks and gathered."""
+    torchrun the MPC batches are split over the ranks and gathered. A game's controls are optimised against the
+    learned value's d* (:func:`reachcli.labels.mpc.solve_batch`)."""
     big_t = float(system.horizon)
     horizon = min((big_t - t_switch) + config.curriculum.refine_every, big_t)
     res = mpc.generate_shared(system, config.mpc, stream_seed(config.seed, 1000 + index), device, value_fn=vf,
@@ -62,7 +63,8 @@ def policy_labels(config: Config, system: System, vf, index: int, device, parent
 
     The first half of the batches (and the first) start at t = 0 and roll out over exactly [0, T]
     (``finetune.dt`` divides T); the others start at a random multiple of dt up to (1 + margin) T. Under
-    torchrun the batches are split over the ranks and gathered.
+    torchrun the batches are split over the ranks and gathered. A game's policy plays the learned value's d*
+    (MADR's opponent): the labels are costs against it, not against the worst disturbance.
     """
     fc = config.finetune
     big_t = float(system.horizon)
@@ -83,8 +85,9 @@ def policy_labels(config: Config, system: System, vf, index: int, device, parent
         if n_edge:
             x0[:n_edge] = near_boundary_states(system, vf, n_edge, 0.0, fc.boundary_band, g, device)
         zeros = torch.zeros(size, k, system.control_dim, device=device)
+        opponent = learned_disturbance(system, vf, t0, fc.dt) if system.disturbance_dim else None
         traj_x, _ = rollout_trajectory(system, x0, zeros, steps, fc.dt, vf.safe_control, t0,
-                                       torch.zeros_like(steps), config.mpc.integrator)
+                                       torch.zeros_like(steps), config.mpc.integrator, opponent)
         t, x, v = bootstrap_labels(system, traj_x.cpu().numpy(), t0.cpu().numpy(), fc.dt,
                                    config.bootstrap.keep_initial, config.bootstrap.box_margin)
         keep = np.abs(t) < fc.dt / 2

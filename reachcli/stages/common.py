@@ -20,14 +20,13 @@ def build_system(config: Config) -> System:
     return system
 
 
-def one_player(system: System, stage: str) -> System:
-    """The stages that learn and check a value (labels, training, verify, the filter) know neither a disturbance nor
-    an obstacle yet (issue 33): they refuse such a system in one line, before any work; ground-truth solves both."""
+def one_player(system: System, stage: str, why: str) -> System:
+    """A stage that knows neither a disturbance nor an obstacle (issue 33; the labels, training and verify know
+    both) refuses such a system in one line, before any work, saying ``why``."""
     what = ("a game (it has a disturbance)" if system.disturbance_dim else
             "a reach-avoid problem" if system.mode == "reach_avoid" else None)
     if what is not None:
-        raise ReachError(f"{stage}: {system.name} is {what}, which only the ground-truth stage handles so far "
-                         "(its MPC labels, training and rollouts count neither the opponent nor the obstacle)")
+        raise ReachError(f"{stage}: {system.name} is {what}; {why}")
     return system
 
 

@@ -31,7 +31,7 @@ from reachcli.files import prepare as files_prepare
 from reachcli.graph import output
 from reachcli.load import load_value_function
 from reachcli.model import ModelConfig
-from reachcli.stages.common import build_system, resolve_device
+from reachcli.stages.common import build_system, one_player, resolve_device
 
 METHODS = ("proposed", "vanilla", "distillation", "neural_cbf")
 NEEDS = {"proposed": ("verify",), "neural_cbf": ("bootstrap",)}  # the case's stages a row reads
@@ -130,6 +130,7 @@ def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
     system = build_system(cfg)
     if system.mode != "avoid":
         raise ReachError(f"compare: a CBF is an avoid construct; {system.name} is a {system.mode} problem")
+    one_player(system, "compare", "the neural CBF is trained and judged without a disturbance")
     labels = read_labels(base / output("bootstrap"), system)
     t, v = torch.as_tensor(labels.t), torch.as_tensor(labels.v)
     safe = torch.as_tensor(labels.x)[(v > 0) & (t <= 0.1 * float(system.horizon))].to(device)
@@ -192,8 +193,8 @@ def compare(make_config: Callable[[list[str]], Config], base: str | Path, method
         raise ArgumentError("methods", f"{bad}: expected some of {list(METHODS)}")
     cfg = make_config([])
     system = build_system(cfg)
-    if system.mode != "avoid" and "neural_cbf" in names and methods is None:
-        names.remove("neural_cbf")  # as in the paper: no CBF row for a reach problem
+    if (system.mode != "avoid" or system.disturbance_dim) and "neural_cbf" in names and methods is None:
+        names.remove("neural_cbf")  # as in the paper: no CBF row for a reach problem (nor for a game)
     device = resolve_device(cfg.device)
     truth = graph.has_truth(cfg, case)
     needs = [s for name in names for s in NEEDS.get(name, ())] + (["ground-truth"] if truth else [])

@@ -25,7 +25,7 @@ from reachcli.files import exclusive, prepare
 from reachcli.labels import mpc
 from reachcli.labels.bootstrap import bootstrap_labels
 from reachcli.progress import bar
-from reachcli.stages.common import build_system, one_player, resolve_device
+from reachcli.stages.common import build_system, resolve_device
 
 
 def parse_shard(text: str | None, env: Mapping[str, str] | None = None) -> tuple[int, int] | None:
@@ -47,7 +47,7 @@ def parse_shard(text: str | None, env: Mapping[str, str] | None = None) -> tuple
 @exclusive
 def gen_mpc(config: Config, out: str | Path, shard: tuple[int, int] | None = None) -> Path:
     """Alg. 1: MPC labels ``(t, x, V)`` with their optimal trajectories; shard i of n if asked."""
-    system = one_player(build_system(config), "gen-mpc")
+    system = build_system(config)
     device = resolve_device(config.device)
     cfg = config.mpc
     std = mpc.noise_std(system, cfg)

@@ -15,7 +15,7 @@ from reachcli.config import Config, check_feasible
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.graph import TRAINING, output
 from reachcli.load import load_value_function
-from reachcli.stages.common import build_system, one_player, resolve_device
+from reachcli.stages.common import build_system, resolve_device
 from reachcli.valuefn import ValueFunction
 from systems.base import System
 
@@ -29,7 +29,7 @@ def same_system(path, vf: ValueFunction, system: System, what: str) -> None:
 def verify(config: Config, model_path: str | Path, out: str | Path, method: str | None = None,
            ground_truth_path: str | Path | None = None, log=print) -> dict:
     """The verified set of a learned V, its recovered volume, the conformal curve (and metrics against a truth)."""
-    system, device = one_player(build_system(config), "verify"), distributed.setup(resolve_device(config.device))
+    system, device = build_system(config), distributed.setup(resolve_device(config.device))
     vc = config.verify
     method = method or vc.method
     if method not in ("scenario", "conformal"):
@@ -56,6 +56,8 @@ def verify(config: Config, model_path: str | Path, out: str | Path, method: str 
         "epsilon": vc.epsilon,
         "beta": vc.beta,
         "method": method,
+        # a game's guarantee holds against these opponents of every rollout, not against every disturbance
+        **({"opponents": ver.opponents(system, vc)} if system.disturbance_dim else {}),
         **res,
         "volume_samples": vols["volume_samples"],
         "dt": vc.dt,

@@ -261,7 +261,9 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
     """Race the system's nominal controller through each filter from start states in the verified set (see
     :func:`choose_start_states`), the filters keeping V above :func:`filter_level`; write the report ``out`` (JSON)
     and the trajectories ``out.with_suffix('.png')``. ``dt`` defaults to ``filter.dt``."""
-    system, device = one_player(build_system(config), "filter"), resolve_device(config.device)
+    system = one_player(build_system(config), "filter", "the safety filter's episodes play no opponent and count no "
+                        "obstacle yet")
+    device = resolve_device(config.device)
     filters = list(dict.fromkeys(filters.split(",") if isinstance(filters, str) else filters))
     bad = [f for f in filters if f not in FILTERS]
     if not filters or bad:

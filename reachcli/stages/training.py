@@ -23,13 +23,13 @@ from reachcli.graph import stage_digest
 from reachcli.labels import policy
 from reachcli.model import build_model
 from reachcli.progress import note
-from reachcli.stages.common import build_system, one_player, resolve_device
+from reachcli.stages.common import build_system, resolve_device
 from reachcli.valuefn import NetworkValueFunction
 
 
 def _setup(config: Config, out: str | Path, phase: str, lr: float):
     """System, device, the config's network, Adam, the phase's generator and its interrupted run (or None)."""
-    system, device = one_player(build_system(config), phase), distributed.setup(resolve_device(config.device))
+    system, device = build_system(config), distributed.setup(resolve_device(config.device))
     files.prepare(out)
     distributed.on_main(lambda: files.remove_stale(ckpt.partial_path(out)))
     torch.manual_seed(config.seed)
@@ -160,7 +160,7 @@ def refine(config: Config, init: str | Path, out: str | Path, time_: float | Non
     """Standalone refinement: a checkpoint and a window start -> new labels (what curriculum does in process)."""
     from reachcli.load import load_value_function
 
-    system, device = one_player(build_system(config), "refine"), resolve_device(config.device)
+    system, device = build_system(config), resolve_device(config.device)
     files.prepare(out)
     ck = ckpt.load_checkpoint(init)
     ckpt.check_fits(init, ck, system, config.model)
