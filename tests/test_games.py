@@ -159,9 +159,9 @@ def test_dubins_reach_avoid_policy_reaches_without_touching(dubins_ra):
     assert float(s.path_cost(run(behind))) > 0
 
 
-def test_the_learning_stages_refuse_a_game_and_a_reach_avoid_problem_in_one_line(tmp_path):
-    """Until the labels, training and rollouts know the opponent and the obstacle, gen-mpc (and training, verify,
-    the filter) say so before any work; the ground truth runs."""
+def test_the_filter_refuses_a_game_and_a_reach_avoid_problem_in_one_line(tmp_path):
+    """The safety filter's episodes play no opponent and count no obstacle: it says so before any work (gen-mpc,
+    training and verify take both: the smoke chain below)."""
     from conftest import ROOT
 
     from reachcli import stages
@@ -171,6 +171,6 @@ def test_the_learning_stages_refuse_a_game_and_a_reach_avoid_problem_in_one_line
     for path, what in ((ROOT / "pipelines" / "air3d.yaml", r"a game \(it has a disturbance\)"),
                        (ROOT / "examples" / "dubins_reach_avoid.yaml", "a reach-avoid problem")):
         cfg = load_config(path, "smoke")
-        with pytest.raises(ReachError, match=f"gen-mpc: .* is {what}, which only the ground-truth stage handles"):
-            stages.gen_mpc(cfg, tmp_path / "mpc.h5")
-        assert not (tmp_path / "mpc.h5").exists()
+        with pytest.raises(ReachError, match=f"filter: .* is {what}; the safety filter's episodes play no opponent"):
+            stages.run_filter(cfg, tmp_path / "none.pt", tmp_path / "filter.json")
+        assert not (tmp_path / "filter.json").exists()
