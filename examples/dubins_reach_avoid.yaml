@@ -2,8 +2,8 @@
 # touching the disc of radius 0.2 at the origin (examples/dubins_reach_avoid.py): a user's own reach-avoid system.
 # Only what differs from the defaults (reachcli/config.py); run from the project root:
 #   reach ground-truth --config examples/dubins_reach_avoid.yaml --profile cpu
-# Only the ground truth is meant for now: the MPC labels and rollouts of the other stages count min l, not the
-# reach-avoid cost (issue 33).
+# Every learning stage counts the reach-avoid path cost (labels, the brat residual, verify); the safety filter
+# does not take it yet (issue 33).
 system: examples.dubins_reach_avoid:DubinsReachAvoid
 case:                     # how it is run and shown (reachcli/case.py)
   plot: {x: x, y: y, slices: [all]}

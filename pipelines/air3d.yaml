@@ -1,7 +1,8 @@
 # DeepReach's Air3D (systems/air3d.py): an evader (control u, |u| <= 3) avoids a pursuer (disturbance d, |d| <= 3),
 # both at 0.75 m/s, in the evader's frame; state (x, y, psi), avoid ||(x, y)|| <= 0.25 over T = 1 s.
-# What differs from the defaults (reachcli/config.py). Only the ground truth is meant for now: the MPC labels and
-# the closed-loop rollouts of the other stages know no disturbance yet (issue 33).
+# What differs from the defaults (reachcli/config.py). The MPC labels play the worst of mpc.disturbance_samples
+# sampled disturbances (refinement: the learned d*), verify every rollout against the learned d* and
+# verify.disturbance_samples sampled ones (issue 33); the safety filter does not take a game yet.
 system: air3d
 case:                     # how it is run and shown (reachcli/case.py)
   plot: {x: x, y: y, slices: [all]}

@@ -174,3 +174,17 @@ def test_the_filter_refuses_a_game_and_a_reach_avoid_problem_in_one_line(tmp_pat
         with pytest.raises(ReachError, match=f"filter: .* is {what}; the safety filter's episodes play no opponent"):
             stages.run_filter(cfg, tmp_path / "none.pt", tmp_path / "filter.json")
         assert not (tmp_path / "filter.json").exists()
+
+
+def test_the_neural_cbf_refuses_a_game_in_one_line(tmp_path):
+    """compare's neural CBF is an avoid barrier without a disturbance: asked for Air3D it says so before reading
+    any labels (compare's default rows leave it out for a game)."""
+    from conftest import ROOT
+
+    from reachcli.config import load_config
+    from reachcli.errors import ReachError
+    from reachcli.stages.compare import _cbf_row
+
+    cfg = load_config(ROOT / "pipelines" / "air3d.yaml", "smoke")
+    with pytest.raises(ReachError, match=r"compare: air3d is a game \(it has a disturbance\); the neural CBF"):
+        _cbf_row(cfg, tmp_path, tmp_path, "cpu", None, print)
