@@ -58,6 +58,10 @@ class MPCConfig:
     horizon_sampling: Literal["per_batch", "per_state"] = "per_batch"  # per_batch: the reference's (first batch full)
     warm_start_fraction: Fraction = 0.4  # share of R spent on the effective horizon with a terminal V
     chunk_states: PosInt = 1000  # memory chunk of states within a batch
+    # games only (a system with a disturbance), before a value exists: each control sample is scored by its worst
+    # cost over this many random disturbance sequences per state (box corners, switching on 4 blocks); refinement
+    # plays the learned value's d* instead. Costs K times the rollouts of a one-player MPC.
+    disturbance_samples: PosInt = 4
 
 
 @dataclass
@@ -183,6 +187,9 @@ class VerifyConfig:
     conformal_samples: PosInt = 300_000
     conformal_levels: PosInt = 100
     chunk: PosInt = 100_000  # states per rollout chunk
+    # games only: besides the learned value's d*, each sampled state is also rolled out against this many random
+    # disturbance sequences (box corners, switching on 4 blocks); a violation if any opponent breaks it; 0: d* only
+    disturbance_samples: Annotated[int, Range(ge=0)] = 4
     slices: dict[str, dict[str, float | str]] = field(default_factory=dict)  # name -> {state: value or state}
 
     def check(self, prefix: str) -> None:
