@@ -73,12 +73,12 @@ def h5_content(path: Path, roots) -> dict:
     out = {}
     with h5py.File(path, "r") as f:
         def visit(name, item):
-            attrs = {k: clean(_plain(v), roots) for k, v in item.attrs.items() if not volatile(k)}
+            attrs = clean({k: _plain(v) for k, v in item.attrs.items()}, roots)
             if isinstance(item, h5py.Dataset):
                 out[name] = (clean(item[()], roots) if item.shape != () else clean(_plain(item[()]), roots), attrs)
             else:
                 out[name] = attrs
-        out["/"] = {k: clean(_plain(v), roots) for k, v in f.attrs.items() if not volatile(k)}
+        out["/"] = clean({k: _plain(v) for k, v in f.attrs.items()}, roots)  # a stored config as in the other files
         f.visititems(visit)
     return out
 

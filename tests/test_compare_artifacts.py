@@ -53,8 +53,17 @@ def test_new_config_keys_are_left_out_only_when_named_and_numbers_still_count(tm
         (d / ".graph").mkdir()
         (d / ".graph" / "verify.json").write_text(name)
         (d / "t.md").write_text(f"| method | MSE | train s |\n|---|---|---|\n| x | 0.1 | {len(name) * 7} |\n")
-    assert ca.compare(tmp_path / "a", tmp_path / "b") == ["differs: r.json at /config/mpc/k"]
+        with h5py.File(d / "l.h5", "w") as f:  # a label set's attributes hold its config too
+            f["v"] = np.array([0.5, 1.0])
+            f.attrs["config"] = json.dumps({"mpc": {"s": 1, **extra.get("mpc", {})}})
+    assert sorted(ca.compare(tmp_path / "a", tmp_path / "b")) == ["differs: l.h5 at ///config/mpc/k",
+                                                                  "differs: r.json at /config/mpc/k"]
     monkeypatch.setattr(ca, "NEW_KEYS", [["mpc", "k"]])
     assert ca.compare(tmp_path / "a", tmp_path / "b") == []
+    with h5py.File(tmp_path / "b" / "l.h5", "a") as f:
+        f["v"][1] = 1.0000001
+    assert ca.compare(tmp_path / "a", tmp_path / "b") == ["differs: l.h5 at /v"]
+    with h5py.File(tmp_path / "b" / "l.h5", "a") as f:
+        f["v"][1] = 1.0
     (tmp_path / "b" / "r.json").write_text(json.dumps({"config": {"mpc": {"s": 1, "k": 4}}, "delta": 0.5000001}))
     assert ca.compare(tmp_path / "a", tmp_path / "b") == ["differs: r.json at /delta"]
