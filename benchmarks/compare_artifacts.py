@@ -34,7 +34,7 @@ NEW_KEYS: list[list[str]] = []  # --new-config-keys, as paths in a config
 
 
 def _drop(config: dict) -> dict:
-    """A stored config without the keys a change added."""
+    """A dict without the keys a change added (``mpc.k`` wherever a dict holds an ``mpc`` section with ``k``)."""
     import copy
 
     config = copy.deepcopy(config)
@@ -50,9 +50,8 @@ def _drop(config: dict) -> dict:
 def clean(obj, roots: tuple[str, str]):
     """A report without its volatile keys, its run folder written as ``<run>``."""
     if isinstance(obj, dict):
-        if NEW_KEYS:
-            obj = {k: _drop(v) if k == "config" and isinstance(v, dict) else v for k, v in obj.items()
-                   if not str(k).endswith("digest")}
+        if NEW_KEYS:  # a stored config, or its sections stored as attributes of their own (a label set's "mpc")
+            obj = _drop({k: v for k, v in obj.items() if not str(k).endswith("digest")})
         return {k: clean(v, roots) for k, v in obj.items() if not volatile(str(k))}
     if isinstance(obj, (list, tuple)):
         return [clean(v, roots) for v in obj]

@@ -56,6 +56,7 @@ def test_new_config_keys_are_left_out_only_when_named_and_numbers_still_count(tm
         with h5py.File(d / "l.h5", "w") as f:  # a label set's attributes hold its config too
             f["v"] = np.array([0.5, 1.0])
             f.attrs["config"] = json.dumps({"mpc": {"s": 1, **extra.get("mpc", {})}})
+            f.attrs["mpc"] = json.dumps({"s": 1, **extra.get("mpc", {})})  # a section as its own attribute
     assert sorted(ca.compare(tmp_path / "a", tmp_path / "b")) == ["differs: l.h5 at ///config/mpc/k",
                                                                   "differs: r.json at /config/mpc/k"]
     monkeypatch.setattr(ca, "NEW_KEYS", [["mpc", "k"]])
