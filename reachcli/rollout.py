@@ -34,12 +34,8 @@ def step(system: System, x: torch.Tensor, u: torch.Tensor, dt: float, method: st
     ``euler`` is the paper's and the reference's; ``rk4`` (as in the reference's later branch) removes
     Euler's O(dt) bias, e.g. the 0.12 m by which Euler at dt = 0.02 shortens a 1.2 s free fall.
     """
-    if d is not None:
-        def f(xx: torch.Tensor) -> torch.Tensor:
-            return system.dynamics(xx, u, d)
-    else:
-        def f(xx: torch.Tensor) -> torch.Tensor:
-            return system.dynamics(xx, u)
+    def f(xx: torch.Tensor) -> torch.Tensor:
+        return system.dynamics(xx, u) if d is None else system.dynamics(xx, u, d)
     if method == "euler":
         return system.wrap_state(x + dt * f(x))
     if method != "rk4":

@@ -76,7 +76,7 @@ def key_of(g: Graph, stage: str) -> dict:
         p = g.path(up)
         if not p.exists():
             raise ReachError(f"{p}: missing, and the {stage} stage reads it (--{param.replace('_', '-')})")
-        made = _read_stamp(p.parent if up != "plot" else p.parent.parent, up)
+        made = _read_stamp(p.parents[len(Path(output(up)).parts) - 1], up)  # the folder the stage wrote into
         inputs[param] = {"path": str(p), "sha256": _fingerprint(p, made)}
     return {"stage": stage, "digest": stage_digest(g.config, stage), "inputs": inputs}
 

@@ -159,15 +159,13 @@ def violations(system: System, vf, x: torch.Tensor, cfg: VerifyConfig, seed: int
     """Which states' safe-policy rollouts over [0, T] fail (non-finite rollouts included); a game's, against any
     of its :func:`opponents`. Under torchrun each rank rolls out whole chunks of ``verify.chunk`` states (the
     batches one process makes) and they are gathered."""
-    nc = -(-x.shape[0] // cfg.chunk)
-    if system.disturbance_dim:
-        mine = [_game_violations(system, vf, x[i * cfg.chunk:(i + 1) * cfg.chunk], cfg, i, seed)
-                for i in distributed.mine(nc)]
-        out = _gathered(mine, x.device)
-        return torch.cat(out) if out else torch.zeros(0, dtype=torch.bool, device=x.device)
-    mine = [system.is_violation(rollout_costs(system, vf, x[i * cfg.chunk:(i + 1) * cfg.chunk], cfg.dt, cfg.chunk,
-                                              cfg.integrator)) for i in distributed.mine(nc)]
-    out = _gathered(mine, x.device)
+    def chunk(i: int) -> torch.Tensor:
+        xc = x[i * cfg.chunk:(i + 1) * cfg.chunk]
+        if system.disturbance_dim:
+            return _game_violations(system, vf, xc, cfg, i, seed)
+        return system.is_violation(rollout_costs(system, vf, xc, cfg.dt, cfg.chunk, cfg.integrator))
+
+    out = _gathered([chunk(i) for i in distributed.mine(-(-x.shape[0] // cfg.chunk))], x.device)
     return torch.cat(out) if out else torch.zeros(0, dtype=torch.bool, device=x.device)
 
 

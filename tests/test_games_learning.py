@@ -257,22 +257,17 @@ def test_smoke_chain_of_a_game_and_a_reach_avoid_problem(case, tmp_path):
     the smoke profiles; the game's report names its opponents, the reach-avoid's labels are path costs."""
     from conftest import ROOT
 
-    from reachcli import stages
+    from reachcli import runner, stages
     from reachcli.artifacts import read_labels
+    from reachcli.case import read_case
     from reachcli.config import load_config
 
     path = ROOT / ("pipelines/air3d.yaml" if case == "air3d" else "examples/dubins_reach_avoid.yaml")
     cfg = load_config(path, "smoke")
-    p = {name: tmp_path / name for name in ("mpc.h5", "boot.h5", "pre.pt", "cur.pt", "fin.pt", "gt.h5", "v.json")}
-    stages.gen_mpc(cfg, p["mpc.h5"])
-    stages.bootstrap(cfg, p["mpc.h5"], p["boot.h5"])
-    stages.pretrain(cfg, p["boot.h5"], p["pre.pt"])
-    stages.curriculum(cfg, p["boot.h5"], p["pre.pt"], p["cur.pt"])
-    stages.finetune(cfg, p["cur.pt"], p["fin.pt"])
-    stages.ground_truth(cfg, p["gt.h5"])
-    report = stages.verify(cfg, p["fin.pt"], p["v.json"], None, p["gt.h5"], log=lambda m: None)
+    runner.run(cfg, read_case(path), tmp_path, ["verify"], log=lambda m: None, show=lambda m: None)
+    report = stages.read_report(tmp_path / "verify.json")
     system = stages.build_system(cfg)
-    labels = read_labels(p["mpc.h5"], system)
+    labels = read_labels(tmp_path / "mpc.h5", system)
     assert len(labels.v) == cfg.mpc.num_states and bool(torch.isfinite(torch.as_tensor(labels.v)).all())
     assert "ground_truth" in report and report["mode"] == system.mode
     if case == "air3d":

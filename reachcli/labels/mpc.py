@@ -423,13 +423,7 @@ def solve_batch(
     else:
         traj_x, traj_u = rollout_trajectory(system, x0, best_u, steps, dt, method=cfg.integrator,
                                             disturbance=feedback_1)
-    if system.mode == "reach_avoid":
-        v = masked_path_cost(system, traj_x, steps)
-    else:
-        lx = system.boundary(torch.nan_to_num(traj_x, nan=0.0))
-        idx = torch.arange(h_max + 1, device=x0.device)
-        lx = torch.where(idx[None, :] <= steps[:, None], lx, INF)
-        v = lx.min(1).values
+    v = masked_path_cost(system, traj_x, steps)
     return MPCBatch(t0=t0, x0=x0, v=v, traj_x=traj_x, traj_u=traj_u)
 
 
