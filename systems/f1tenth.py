@@ -198,21 +198,17 @@ class F1Tenth(ControlAffineSystem):
 
     def nominal_controller(self):
         """Pure pursuit on the centreline at an aggressive speed profile (the standard F1TENTH racer): it
-        takes corners at twice the lateral acceleration the tyres hold (mu g), so it crashes."""
+        takes corners at twice the lateral acceleration the tyres hold (mu g), so it crashes. A map without a
+        centreline CSV drives the line midway between its walls, counter-clockwise."""
         from reachcli.pursuit import PurePursuit
 
-        if self.track.centreline is None:
-            return None
-        return PurePursuit(self.track.centreline, self.lf + self.lr, lookahead=1.5, speed=9.0,
+        return PurePursuit(self.track.derive_centreline(), self.lf + self.lr, lookahead=1.5, speed=9.0,
                            lateral_accel=2.0 * self.mu * self.gravity, lookahead_time=0.15,
                            max_steer=self.steer_max)
 
     def filter_start_states(self, n: int, generator: torch.Generator | None, device=None) -> torch.Tensor:
         """Racing poses: on the centreline (up to 0.5 m off it), heading along the lap, at 2-6 m/s."""
-        pts = self.track.centreline
-        if pts is None:
-            return super().filter_start_states(n, generator, device)
-        c = torch.as_tensor(pts, dtype=torch.float32, device=device)
+        c = torch.as_tensor(self.track.derive_centreline(), dtype=torch.float32, device=device)
         i = torch.randint(0, c.shape[0], (n,), generator=generator, device=device)
         ahead = c[(i + 1) % c.shape[0]] - c[i]
         heading = torch.atan2(ahead[:, 1], ahead[:, 0])

@@ -109,6 +109,49 @@ def load_centreline(csv_path: str | Path) -> np.ndarray:
     return np.ascontiguousarray(data[:, :2])
 
 
+def ring_centreline(corridor: np.ndarray, xs: np.ndarray, ys: np.ndarray, start: tuple[float, float],
+                    spacing: float = 0.2, smooth: float | None = None, source: str = "array") -> np.ndarray:
+    """The centreline of a ring-shaped corridor, for maps that ship walls but no centreline CSV: ``[K, 2]``.
+
+    The points equidistant from the two walls: the zero level of d(infield) - d(outside), where the outside is the
+    non-corridor component that touches the map's edge and the infield the largest one that does not. The level's
+    longest closed line is resampled every ``spacing`` m of arc, smoothed by a circular Gaussian of ``smooth`` m
+    (default three pixels: the pixel staircase would make pure pursuit's steering chatter, more would cut corners),
+    turned counter-clockwise (the lap's direction: the map gives none) and rolled to start nearest ``start``.
+    """
+    from contourpy import contour_generator
+
+    walls = ~np.pad(corridor, 1)  # the map's edge is a wall, as for l
+    labels, count = ndimage.label(walls, structure=np.ones((3, 3), dtype=bool))
+    border = labels[0, 0]
+    inner = [k for k in range(1, count + 1) if k != border]
+    if not inner:
+        raise ValueError(f"track {source}: the corridor is not a ring (no infield inside it), so no centreline "
+                         "can be derived; give one as <map>_centreline.csv")
+    sizes = ndimage.sum(np.ones(labels.shape), labels, inner)
+    infield = labels == inner[int(np.argmax(sizes))]
+    phi = (ndimage.distance_transform_edt(~infield) - ndimage.distance_transform_edt(labels != border))[1:-1, 1:-1]
+    lines = [line for line in contour_generator(xs, ys, phi).lines(0.0) if len(line) >= 4]
+    if not lines:
+        raise ValueError(f"track {source}: no line lies midway between the walls; give a centreline CSV")
+    line = max(lines, key=len)
+    if np.linalg.norm(line[0] - line[-1]) > 2 * float(xs[1] - xs[0]):
+        raise ValueError(f"track {source}: the line midway between the walls is not closed; give a centreline CSV")
+    closed = np.vstack([line[:-1], line[:1]]) if np.allclose(line[0], line[-1]) else np.vstack([line, line[:1]])
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
+    k = max(int(round(arc[-1] / spacing)), 8)
+    s = np.arange(k) * (arc[-1] / k)
+    points = np.stack([np.interp(s, arc, closed[:, 0]), np.interp(s, arc, closed[:, 1])], -1)
+    smooth = 3 * float(xs[1] - xs[0]) if smooth is None else smooth
+    if smooth > 0:
+        points = ndimage.gaussian_filter1d(points, smooth / (arc[-1] / k), axis=0, mode="wrap")
+    x, y = points[:, 0], points[:, 1]
+    if np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y) < 0:  # twice the signed area: < 0 is clockwise
+        points = points[::-1]
+    first = int(np.argmin(np.linalg.norm(points - np.asarray(start, dtype=np.float64), axis=1)))
+    return np.ascontiguousarray(np.roll(points, -first, axis=0))
+
+
 class Track:
     """The drivable corridor of a map and its signed distance l (metres, > 0 inside the corridor).
 
@@ -149,6 +192,7 @@ class Track:
         self.xs = torch.tensor(self.origin[0] + (np.arange(width) + 0.5) * self.resolution, dtype=torch.float64)
         self.ys = torch.tensor(self.origin[1] + (np.arange(height) + 0.5) * self.resolution, dtype=torch.float64)
         self.centreline = None if centreline is None else np.asarray(centreline, dtype=np.float64).reshape(-1, 2)
+        self.centreline_source = "given" if centreline is not None else None
         self._image = image if image is not None else np.where(free, 255, 0).astype(np.uint8)
         self._grids: dict[tuple[torch.device, torch.dtype], torch.Tensor] = {}
 
@@ -167,6 +211,14 @@ class Track:
                 raise ValueError(f"track {path}: give a start (x, y) in the corridor, or a centreline to start on")
             start = tuple(points[0])
         return cls(rosmap.free, rosmap.resolution, rosmap.origin, start, points, rosmap.grey, str(path))
+
+    def derive_centreline(self) -> np.ndarray:
+        """Set (and return) the centreline midway between the walls where the map came without one."""
+        if self.centreline is None:
+            self.centreline = ring_centreline(self.corridor, self.xs.numpy(), self.ys.numpy(), self.start,
+                                              source=self.source)
+            self.centreline_source = "derived"
+        return self.centreline
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:

@@ -229,3 +229,37 @@ def test_the_gym_example_map():
     assert 1.4 <= float(track.grid.max()) <= 1.6  # the reference says about 1.56 m
     xmin, xmax, ymin, ymax = track.extent
     assert 50 < xmax - xmin < 60 and 40 < ymax - ymin < 50
+    c = track.derive_centreline()  # the map ships walls only
+    lap = np.linalg.norm(np.diff(c, axis=0), axis=1).sum()
+    assert track.distance(torch.from_numpy(c)).min() > 1.0 and 150 < lap < 175
+
+
+def test_a_ring_without_a_centreline_gets_the_midline_counter_clockwise_from_the_start(ring):
+    start = (CENTRE[0], CENTRE[1] - 1.7)  # the bottom of the ring
+    track = Track.from_map(ring, start=start)
+    assert track.centreline is None
+    c = track.derive_centreline()
+    assert track.centreline is c and track.centreline_source == "derived"
+    r = np.hypot(c[:, 0] - CENTRE[0], c[:, 1] - CENTRE[1])
+    assert np.abs(r - (R1 + R2) / 2).max() < 2 * RES  # midway between the walls, to the pixel
+    assert np.linalg.norm(c[0] - np.array([CENTRE[0], CENTRE[1] - 1.75])) < 0.2  # begins nearest the start
+    angle = np.unwrap(np.arctan2(c[:, 1] - CENTRE[1], c[:, 0] - CENTRE[0]))
+    assert np.all(np.diff(angle) > 0) and angle[-1] - angle[0] == pytest.approx(2 * np.pi, abs=0.2)  # one CCW lap
+    assert np.linalg.norm(np.diff(c, axis=0), axis=1).max() < 0.21  # 0.2 m spacing
+
+
+def test_the_derived_midline_of_the_circuit_is_its_shipped_centreline():
+    track = Track.from_map(DEFAULT_TRACK)
+    shipped, track.centreline = track.centreline, None
+    derived = track.derive_centreline()
+    nearest = np.linalg.norm(derived[:, None, :] - shipped[None, :, :], axis=-1).min(1)
+    assert nearest.max() < 0.15  # the CSV's points are 0.2 m apart: within half of that, plus a pixel
+    assert np.linalg.norm(derived[0] - shipped[0]) < 0.2
+
+
+def test_a_corridor_that_is_no_ring_has_no_midline(tmp_path):
+    free = np.zeros((60, 60), dtype=bool)
+    free[10:50, 10:50] = True  # a plain room: no infield
+    track = Track.from_map(write_map(tmp_path, "room", free), start=(ORIGIN[0] + 1.5, ORIGIN[1] + 1.5))
+    with pytest.raises(ValueError, match=r"room.yaml.*not a ring.*centreline\.csv"):
+        track.derive_centreline()
