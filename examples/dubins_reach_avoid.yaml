@@ -3,7 +3,7 @@
 # Only what differs from the defaults (reachcli/config.py); run from the project root:
 #   reach ground-truth --config examples/dubins_reach_avoid.yaml --profile cpu
 # Every learning stage counts the reach-avoid path cost (labels, the brat residual, verify); the safety filter
-# does not take it yet (issue 33).
+# refuses it in one line: it keeps a system out of a failure set, and a liveness filter is not built (issue 33).
 system: examples.dubins_reach_avoid:DubinsReachAvoid
 case:                     # how it is run and shown (reachcli/case.py)
   plot: {x: x, y: y, slices: [all]}

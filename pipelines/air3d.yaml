@@ -2,7 +2,7 @@
 # both at 0.75 m/s, in the evader's frame; state (x, y, psi), avoid ||(x, y)|| <= 0.25 over T = 1 s.
 # What differs from the defaults (reachcli/config.py). The MPC labels play the worst of mpc.disturbance_samples
 # sampled disturbances (refinement: the learned d*), verify every rollout against the learned d* and
-# verify.disturbance_samples sampled ones (issue 33); the safety filter does not take a game yet.
+# verify.disturbance_samples sampled ones; the safety filter's episodes play filter.opponent (issue 33).
 system: air3d
 case:                     # how it is run and shown (reachcli/case.py)
   plot: {x: x, y: y, slices: [all]}

@@ -244,6 +244,9 @@ class FilterConfig:
     certify_samples: Annotated[int, Range(ge=0)] = 2000  # closed loops from the start set per certified filter; 0: off
     certify: list[Literal["none", "switch", "blend", "lookahead", "mpc"]] = field(
         default_factory=lambda: ["none", "switch", "blend", "lookahead"])  # mpc: 2,000 online MPC loops (slow)
+    # a game's episodes (and certified loops): the disturbance plays the learned value's d* (the worst case the
+    # value knows), random corners of its box switched every T ("sampled"), or d = 0 ("none")
+    opponent: Literal["learned", "sampled", "none"] = "learned"
 
 
 def digest_of(data: dict, sections: tuple[str, ...] | None = None) -> str:

@@ -18,6 +18,13 @@ verified closed loop does, :func:`reachcli.rollout.policy_step`), the dynamics a
   first control of the best-scoring candidate. V at the end state is read at the same ``t`` (a full horizon
   again, so that the kept level carries over from step to step, not a horizon shrinking by h dt).
 * :class:`MPCFilter` (``mpc``): ``switch`` with V replaced by the online sampling MPC's estimate (Alg. 1).
+
+A game (a system with a disturbance) is filtered against the worst disturbance each filter can know of:
+``blend``'s half-space against d* = ``optimal_disturbance(x, grad V)`` (so it holds for every d in the box),
+the lookahead's candidates rolled out against the value's d*, the online MPC's sequences scored by the worst of
+``mpc.disturbance_samples`` random opponents (as gen-mpc's labels are); ``switch``'s safe control is the value's
+game policy (the best u against the worst d). The episodes' own opponent is the caller's
+(:mod:`reachcli.stages.filter`).
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ import torch
 
 from reachcli.config import MPCConfig
 from reachcli.labels import mpc
-from reachcli.rollout import clip_to_box, step
+from reachcli.rollout import clip_to_box, sample_disturbances, step
 from systems.base import ControlAffineSystem, System
 
 KINDS = ("none", "switch", "blend", "lookahead")
@@ -43,16 +50,22 @@ def value_and_gradient(vf, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tens
 
 def half_space(system: System, x: torch.Tensor, p: torch.Tensor, level: torch.Tensor,
                u_ref: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(a [B, m], b [B])`` with ``p . f(x, u) >= level  <=>  a . u >= b``.
+    """``(a [B, m], b [B])`` with ``p . f(x, u, d*) >= level  <=>  a . u >= b``.
 
     Exact for a control-affine system (a = G^T p, b = level - p . f0); any other system is linearised in u
-    at ``u_ref`` (then the half-space is exact at ``u_ref`` itself, so the nominal's check is).
+    at ``u_ref`` (then the half-space is exact at ``u_ref`` itself, so the nominal's check is). In a game d* is
+    the disturbance against the control, ``optimal_disturbance(x, p)`` (the box's point that minimises p . f for
+    avoid): a u in the half-space then keeps ``p . f >= level`` against every disturbance in its box.
     """
+    d = system.optimal_disturbance(x, p) if system.disturbance_dim else None
     if isinstance(system, ControlAffineSystem):
-        return system.control_gains(x, p), level - (p * system.open_loop_dynamics(x)).sum(-1)
+        drift = system.open_loop_dynamics(x)
+        if d is not None:
+            drift = drift + system.disturbance_effect(x, d)
+        return system.control_gains(x, p), level - (p * drift).sum(-1)
     with torch.enable_grad():
         u = u_ref.detach().requires_grad_(True)
-        h = (p * system.dynamics(x, u)).sum(-1)
+        h = (p * (system.dynamics(x, u) if d is None else system.dynamics(x, u, d))).sum(-1)
         (a,) = torch.autograd.grad(h.sum(), u)
     return a, level - h.detach() + (a * u_ref).sum(-1)
 
@@ -185,17 +198,20 @@ class SafetyFilter:
         return torch.cat(fixed)
 
     def scores(self, t: torch.Tensor, x: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
-        """``[K, B]``: J = min(min_{k <= h} l(x_k), V(x_h, t + h)) of each candidate (-inf where not finite)."""
+        """``[K, B]``: J = min(min_{k <= h} l(x_k), V(x_h, t + h)) of each candidate (-inf where not finite); in a
+        game each rolled out against the value's d*."""
         s = self.system
         k, b, m = cand.shape
         xs = x.unsqueeze(0).expand(k, b, x.shape[-1]).reshape(k * b, -1)
         us = cand.reshape(k * b, m).clone() if self.policy else cand.reshape(k * b, m)
         cost = s.boundary(xs)
+        game = s.disturbance_dim > 0
         for i in range(self.steps):
+            tp = (t.to(xs.dtype) + i * self.dt).clamp(max=float(s.horizon))
             if i > 0 and self.policy:  # row 1 follows the value's policy (re-evaluated each step), not held
-                tp = (t.to(xs.dtype) + i * self.dt).clamp(max=float(s.horizon))
                 us[b:2 * b] = self.vf.safe_control(tp, clip_to_box(s, xs[b:2 * b])).to(us.dtype)
-            xs = step(s, xs, s.clamp_control(xs, us), self.dt, self.method)
+            d = self.vf.disturbance(tp.repeat(k), clip_to_box(s, xs)).to(xs.dtype) if game else None
+            xs = step(s, xs, s.clamp_control(xs, us), self.dt, self.method, d)
             cost = torch.minimum(cost, s.boundary(xs))
         tt = (t.to(xs.dtype) + self.steps * self.dt).clamp(max=float(s.horizon)).repeat(k)  # V(x_h, t + h): the DPP
         j = torch.minimum(cost, self.vf.value(tt, clip_to_box(s, xs)).to(cost.dtype))
@@ -259,7 +275,12 @@ class MPCFilter:
         else:
             nominal = mpc.nominal_controls(s, self.cfg, x, h)
         steps = torch.full((x.shape[0],), h, dtype=torch.long, device=x.device)
-        best_u, cost = mpc.optimize(s, x, steps, nominal.contiguous(), self.cfg, self.iterations, self.generator)
+        opponents = None
+        if s.disturbance_dim:  # a game: each sequence scored by the worst of K random opponents, as gen-mpc's
+            opponents = sample_disturbances(s, (x.shape[0], self.cfg.disturbance_samples), h, self.generator,
+                                            x.device, x.dtype)
+        best_u, cost = mpc.optimize(s, x, steps, nominal.contiguous(), self.cfg, self.iterations, self.generator,
+                                    opponents=opponents)
         if rows is not None:
             if self.plan is None:
                 self.plan = torch.zeros((int(rows.max()) + 1, h, s.control_dim), dtype=x.dtype, device=x.device)

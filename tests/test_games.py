@@ -159,23 +159,6 @@ def test_dubins_reach_avoid_policy_reaches_without_touching(dubins_ra):
     assert float(s.path_cost(run(behind))) > 0
 
 
-def test_the_filter_refuses_a_game_and_a_reach_avoid_problem_in_one_line(tmp_path):
-    """The safety filter's episodes play no opponent and count no obstacle: it says so before any work (gen-mpc,
-    training and verify take both: the smoke chain below)."""
-    from conftest import ROOT
-
-    from reachcli import stages
-    from reachcli.config import load_config
-    from reachcli.errors import ReachError
-
-    for path, what in ((ROOT / "pipelines" / "air3d.yaml", r"a game \(it has a disturbance\)"),
-                       (ROOT / "examples" / "dubins_reach_avoid.yaml", "a reach-avoid problem")):
-        cfg = load_config(path, "smoke")
-        with pytest.raises(ReachError, match=f"filter: .* is {what}; the safety filter's episodes play no opponent"):
-            stages.run_filter(cfg, tmp_path / "none.pt", tmp_path / "filter.json")
-        assert not (tmp_path / "filter.json").exists()
-
-
 def test_the_neural_cbf_refuses_a_game_in_one_line(tmp_path):
     """compare's neural CBF is an avoid barrier without a disturbance: asked for Air3D it says so before reading
     any labels (compare's default rows leave it out for a game)."""

@@ -23,9 +23,9 @@ from reachcli.certificate import Certificate, certificate
 from reachcli.config import Config, MPCConfig
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.load import load_value_function
-from reachcli.rollout import clip_to_box, step
+from reachcli.rollout import clip_to_box, sample_disturbances, step
 from reachcli.safety_filter import MPCFilter, SafetyFilter
-from reachcli.stages.common import build_system, one_player, resolve_device
+from reachcli.stages.common import build_system, resolve_device
 from reachcli.stages.evaluate import read_report, same_system
 from reachcli.verify import epsilon_bound
 from systems.base import System
@@ -33,6 +33,11 @@ from systems.base import System
 FILTERS = ("none", "switch", "blend", "lookahead", "mpc")
 MPC_ITERATIONS = 2  # online, warm-started from the previous step's plan: config.mpc.iterations is for labels
 MAX_POINTS = 500  # trajectory points kept per episode for the plot
+OPPONENT_RULES = {  # what a game's disturbance plays in the episodes and the certified loops (filter.opponent)
+    "learned": "d*(x) = optimal_disturbance(x, grad V(x, 0)): the worst case the value knows",
+    "sampled": "a random corner of the disturbance box per episode, switched every T",
+    "none": "d = 0",
+}
 
 
 @dataclass
@@ -73,10 +78,39 @@ def _apply(filt, t: torch.Tensor, x: torch.Tensor, u: torch.Tensor, rows: torch.
     return filt.control(t, x, u)
 
 
+Opponent = Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor]  # (step k, states [R, n], their rows) -> d
+
+
+def episode_opponent(kind: str, system: System, vf, batch: int, steps: int, dt: float,
+                     generator: torch.Generator | None = None) -> Opponent | None:
+    """A game's opponent in the episodes (None for a one-player system or ``none``, d = 0): ``learned``, the value's
+    d*(x) at t = 0, the worst case the value knows; ``sampled``, a random corner of the disturbance box per
+    episode, switched every T (:func:`reachcli.rollout.sample_disturbances`, drawn once for ``batch`` rows)."""
+    if not system.disturbance_dim or kind == "none":
+        return None
+    if kind == "learned":
+        def learned(k: int, x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+            t = torch.zeros(x.shape[0], dtype=x.dtype, device=x.device)
+            return vf.disturbance(t, clip_to_box(system, x)).to(x.dtype)
+        return learned
+    if kind != "sampled":
+        raise ValueError(f"unknown opponent {kind!r} (expected learned, sampled or none)")
+    if generator is None:
+        raise ValueError("sampled opponents need a generator")
+    blocks = max(1, math.ceil(steps * dt / float(system.horizon) - 1e-9))
+    seq = sample_disturbances(system, (batch,), steps, generator, generator.device, blocks=blocks)
+
+    def sampled(k: int, x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        lo, hi = system.disturbance_box(x)
+        return torch.maximum(torch.minimum(seq[k, rows].to(x.dtype), hi), lo)
+    return sampled
+
+
 def run_episodes(system: System, vf, nominal: Callable, filt, x0: torch.Tensor, dt: float, steps: int,
-                 method: str = "euler", keep_every: int = 1, on_step: Callable[[int, int], None] | None = None
-                 ) -> Episodes:
-    """All episodes of one filter, batched: the nominal at episode time k dt, filtered at the value's t = 0."""
+                 method: str = "euler", keep_every: int = 1, on_step: Callable[[int, int], None] | None = None,
+                 opponent: Opponent | None = None) -> Episodes:
+    """All episodes of one filter, batched: the nominal at episode time k dt, filtered at the value's t = 0; a
+    game's disturbance plays ``opponent`` (:func:`episode_opponent`; None: d = 0)."""
     x = x0.clone()
     b = x.shape[0]
     collided = ~(system.boundary(x) > 0) | ~torch.isfinite(x).all(-1)
@@ -94,7 +128,7 @@ def run_episodes(system: System, vf, nominal: Callable, filt, x0: torch.Tensor, 
             xa = x[rows]
             t_ep = torch.full((rows.numel(),), k * dt, dtype=x.dtype, device=x.device)
             u = _apply(filt, torch.zeros_like(t_ep), xa, nominal(t_ep, xa).to(x.dtype), rows)
-            xn = step(system, xa, u, dt, method)
+            xn = step(system, xa, u, dt, method, None if opponent is None else opponent(k, xa, rows))
             finite = torch.isfinite(xn).all(-1)
             hit = ~(system.boundary(xn) > 0) | ~finite
             if iv is not None:
@@ -122,14 +156,15 @@ def evaluate_filters(system: System, vf, nominal: Callable, x0: torch.Tensor, fi
                      mpc_cfg: MPCConfig | None = None, generator: torch.Generator | None = None,
                      mpc_iterations: int = MPC_ITERATIONS, keep_every: int = 1,
                      on_step: Callable[[str, int, int], None] | None = None,
-                     lookahead: dict | None = None) -> dict[str, Episodes]:
-    """Each filter's episodes from the same start states ``x0 [B, n]`` (the stage's core, no files)."""
+                     lookahead: dict | None = None, opponent: Opponent | None = None) -> dict[str, Episodes]:
+    """Each filter's episodes from the same start states ``x0 [B, n]`` (and, in a game, against the same
+    ``opponent``): the stage's core, no files."""
     out = {}
     for name in filters:
         look = {"method": method, **(lookahead or {})}
         filt = make_filter(name, system, vf, gamma, threshold, mpc_cfg, generator, mpc_iterations, dt, look)
         hook = (lambda k, c, name=name: on_step(name, k, c)) if on_step is not None else None
-        out[name] = run_episodes(system, vf, nominal, filt, x0, dt, steps, method, keep_every, hook)
+        out[name] = run_episodes(system, vf, nominal, filt, x0, dt, steps, method, keep_every, hook, opponent)
     return out
 
 
@@ -169,13 +204,13 @@ def start_states(system: System, vf, n: int, delta: float, generator: torch.Gene
 
 
 def certify(system: System, vf, nominal: Callable, filt, x0: torch.Tensor, dt: float, steps: int, horizon_t: float,
-            beta: float, method: str = "euler") -> dict:
+            beta: float, method: str = "euler", opponent: Opponent | None = None) -> dict:
     """The filtered loop's own guarantee: the nominal through ``filt`` from each state of ``x0`` (drawn in the start
     set) for ``steps`` steps; a violation is a collision (l <= 0 or a non-finite state), counted within the value's
     horizon T and within the whole episode, each with its one-sided scenario bound eps at ``beta`` (the verify
     stage's :func:`reachcli.verify.epsilon_bound`): with confidence 1 - beta, a start state drawn as these were
-    collides with probability at most eps."""
-    ep = run_episodes(system, vf, nominal, filt, x0, dt, steps, method, keep_every=steps)
+    collides with probability at most eps (in a game: against ``opponent``, not every opponent)."""
+    ep = run_episodes(system, vf, nominal, filt, x0, dt, steps, method, keep_every=steps, opponent=opponent)
     n = int(x0.shape[0])
     steps_t = min(steps, max(1, int(round(horizon_t / dt))))
     k_t = int((ep.collided & (ep.driven <= steps_t)).sum())
@@ -261,8 +296,10 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
     """Race the system's nominal controller through each filter from start states in the verified set (see
     :func:`choose_start_states`), the filters keeping V above :func:`filter_level`; write the report ``out`` (JSON)
     and the trajectories ``out.with_suffix('.png')``. ``dt`` defaults to ``filter.dt``."""
-    system = one_player(build_system(config), "filter", "the safety filter's episodes play no opponent and count no "
-                        "obstacle yet")
+    system = build_system(config)
+    if system.mode != "avoid":
+        raise ReachError(f"system {system.name}: the safety filter keeps a system out of its failure set (an avoid "
+                         f"problem); {system.mode!r} has a target to reach, whose filter is not built")
     device = resolve_device(config.device)
     filters = list(dict.fromkeys(filters.split(",") if isinstance(filters, str) else filters))
     bad = [f for f in filters if f not in FILTERS]
@@ -276,8 +313,6 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
                            ("latency_samples", latency_samples, latency_samples >= 0)):
         if not (ok and math.isfinite(value)):
             raise ArgumentError(arg, f"{value}: out of range")
-    if system.mode != "avoid":
-        raise ReachError(f"system {system.name}: the safety filter needs an avoid problem, not {system.mode!r}")
     nominal = system.nominal_controller()
     if nominal is None:
         raise ReachError(f"system {system.name}: this system has no nominal controller for the filter "
@@ -309,9 +344,13 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
             look = {"steps": fc.lookahead_steps, "samples": fc.lookahead_samples, "noise": fc.lookahead_noise,
                     "method": fc.lookahead_integrator or method, "dt": fc.lookahead_dt, "policy": fc.lookahead_policy,
                     "lattice": fc.lookahead_lattice}
+            game = system.disturbance_dim > 0
+            go = rng.generator(device, rng.stream_seed(config.seed, 4002)) if game else None
+            opponent = episode_opponent(fc.opponent, system, vf, episodes, steps, dt, go)
             results = evaluate_filters(system, vf, nominal, x0, filters, dt, steps, gamma=gamma, threshold=level,
                                        method=method, mpc_cfg=config.mpc, generator=g, mpc_iterations=mpc_iterations,
-                                       keep_every=max(1, steps // MAX_POINTS), on_step=on_step, lookahead=look)
+                                       keep_every=max(1, steps // MAX_POINTS), on_step=on_step, lookahead=look,
+                                       opponent=opponent)
         lat = {}
         for name, ep in results.items():
             pool = ep.path.reshape(-1, ep.path.shape[-1])
@@ -328,8 +367,9 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
                 f"({drawn:,} drawn), over T = {float(system.horizon):g} s and the episode's {horizon_s:g} s")
             for name in todo:
                 filt = make_filter(name, system, vf, gamma, level, config.mpc, gc, mpc_iterations, dt, look)
+                oc = episode_opponent(fc.opponent, system, vf, kept, steps, dt, go)
                 certified[name] = certify(system, vf, nominal, filt, xc, dt, steps, float(system.horizon),
-                                          config.verify.beta, method)
+                                          config.verify.beta, method, oc)
                 c = certified[name]
                 log(f"  {name:>9}: {c['violations']['T']} / {c['violations']['episode']} of {kept:,} collide "
                     f"within T / the episode: eps {c['epsilon_T']:.3g} / {c['epsilon_episode']:.3g} at beta "
@@ -355,6 +395,8 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
         "seed": config.seed,
         "config_digest": config.digest(),
         "lookahead": {**look, "dt": look["dt"] if look["dt"] is not None else dt},
+        **({"opponent": {"kind": fc.opponent, "disturbance": list(system.disturbance_names),
+                         "rule": OPPONENT_RULES[fc.opponent]}} if game else {}),
         "mpc": {"samples": config.mpc.samples, "iterations": mpc_iterations, "dt": config.mpc.dt,
                 "horizon_steps": max(1, int(math.ceil(float(system.horizon) / config.mpc.dt - 1e-6))),
                 "rule": "first control of the best sequence where its cost min_k l(x_k) < threshold, else nominal"},
