@@ -203,10 +203,10 @@ def systems_cmd() -> None:
     """List the built-in systems with their dimension, horizon and problem type."""
     from systems import REGISTRY
 
-    typer.echo(f"{'name':<12} {'dim':>4} {'controls':>8} {'T':>6}  {'mode':<6} description")
+    typer.echo(f"{'name':<12} {'dim':>4} {'controls':>8} {'T':>6}  {'mode':<11} description")
     for name, cls in sorted(REGISTRY.items()):
         s = cls()
-        typer.echo(f"{name:<12} {s.state_dim:>4} {s.control_dim:>8} {s.horizon:>6g}  {s.mode:<6} {s.description}")
+        typer.echo(f"{name:<12} {s.state_dim:>4} {s.control_dim:>8} {s.horizon:>6g}  {s.mode:<11} {s.description}")
 
 
 @app.command("merge")

@@ -12,12 +12,14 @@ from systems.drone2d import Drone2D
 from systems.f1tenth import F1Tenth
 from systems.pubsub import PubSub, PubSubPair
 from systems.quadrotor import Quadrotor
+from systems.quadrotor_ra import QuadrotorReachAvoid
 
-REGISTRY: dict[str, type[System]] = {c.name: c for c in (Drone2D, F1Tenth, Quadrotor, PubSub, PubSubPair, Air3D)}
+REGISTRY: dict[str, type[System]] = {c.name: c for c in (Drone2D, F1Tenth, Quadrotor, QuadrotorReachAvoid, PubSub,
+                                                           PubSubPair, Air3D)}
 
 __all__ = [
-    "REGISTRY", "Air3D", "ControlAffineSystem", "Drone2D", "F1Tenth", "PubSub", "PubSubPair", "Quadrotor", "System",
-    "get_system", "system_class",
+    "REGISTRY", "Air3D", "ControlAffineSystem", "Drone2D", "F1Tenth", "PubSub", "PubSubPair", "Quadrotor",
+    "QuadrotorReachAvoid", "System", "get_system", "system_class",
 ]
 
 

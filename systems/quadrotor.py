@@ -201,10 +201,14 @@ class Quadrotor(ControlAffineSystem):
     # ---- failure function -----------------------------------------------------------------
     def boundary(self, x: torch.Tensor) -> torch.Tensor:
         """Signed distance from the rotor disc to the cylinder: max(rho - w, 0) - R (reference), or exact."""
-        n = body_z(x[..., 3:7])
+        return self.cylinder_distance(x[..., :2], body_z(x[..., 3:7]))
+
+    def cylinder_distance(self, p_xy: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+        """The rotor disc (centre ``p_xy`` relative to a cylinder's axis, normal ``n``) to a cylinder of radius R:
+        the reference's max(rho - w, 0) - R, or the exact distance (``failure``); negative inside."""
         if self.failure == "exact":
-            return disc_axis_distance(x[..., :2], n, self.arm) - self.collision_radius
-        rho, w = disc_extent_reference(x[..., :2], n, self.arm)
+            return disc_axis_distance(p_xy, n, self.arm) - self.collision_radius
+        rho, w = disc_extent_reference(p_xy, n, self.arm)
         return (rho - w).clamp_min(0.0) - self.collision_radius
 
     def obstacles_2d(self, xdim: str, ydim: str) -> list[tuple[float, float, float]]:
