@@ -241,7 +241,8 @@ class System:
         return None
 
     def obstacles_2d(self, xdim: str, ydim: str) -> list[tuple[float, float, float]]:
-        """Circles (centre x, centre y, radius) to draw on a plot over these two states."""
+        """Circles (centre x, centre y, radius) to draw on a plot over these two states (a plot fills the target,
+        the obstacle and the failure set from l and g itself, and leaves out a circle that is one of them)."""
         return []
 
     def background_2d(self, xdim: str, ydim: str):
