@@ -171,3 +171,23 @@ def test_the_neural_cbf_refuses_a_game_in_one_line(tmp_path):
     cfg = load_config(ROOT / "pipelines" / "air3d.yaml", "smoke")
     with pytest.raises(ReachError, match=r"compare: air3d is a game \(it has a disturbance\); the neural CBF"):
         _cbf_row(cfg, tmp_path, tmp_path, "cpu", None, print)
+
+
+def test_compare_says_why_it_runs_no_neural_cbf_row():
+    """A game or a reach-avoid problem gets no CBF row in Table II, and the table says why in a line."""
+    from conftest import ROOT
+
+    from reachcli.config import load_config
+    from reachcli.stages.common import build_system
+    from reachcli.stages.compare import cbf_refusal, format_table
+
+    air = build_system(load_config(ROOT / "pipelines" / "air3d.yaml", "smoke"))
+    ra = build_system(load_config(ROOT / "examples" / "dubins_reach_avoid.yaml", "smoke"))
+    assert cbf_refusal(build_system(load_config(ROOT / "pipelines" / "drone2d.yaml", "smoke"))) is None
+    assert "air3d is a game" in cbf_refusal(air)
+    assert "reach_avoid problem" in cbf_refusal(ra)
+    row = {"method": "vanilla", "learned_volume": 0.5, "recovered_volume": 0.25, "mse": 0.01,
+           "rollout_failure_rate": None, "train_seconds": 3.0}
+    text = format_table({"slice": None, "rows": [row], "not_run": {"neural_cbf": cbf_refusal(air)}})
+    assert text.splitlines()[2].startswith("| vanilla | 50.00% | 25.00% |")
+    assert text.splitlines()[-1] == f"neural_cbf: not run: {cbf_refusal(air)}"

@@ -20,16 +20,6 @@ def build_system(config: Config) -> System:
     return system
 
 
-def one_player(system: System, stage: str, why: str) -> System:
-    """A stage that knows neither a disturbance nor an obstacle (issue 33; the labels, training and verify know
-    both) refuses such a system in one line, before any work, saying ``why``."""
-    what = ("a game (it has a disturbance)" if system.disturbance_dim else
-            "a reach-avoid problem" if system.mode == "reach_avoid" else None)
-    if what is not None:
-        raise ReachError(f"{stage}: {system.name} is {what}; {why}")
-    return system
-
-
 def resolve_device(name: str) -> torch.device:
     """``cpu`` or ``cuda[:i]``; asking for CUDA where there is none is a clear error."""
     if name.startswith("cuda") and not torch.cuda.is_available():

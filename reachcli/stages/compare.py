@@ -31,7 +31,8 @@ from reachcli.files import prepare as files_prepare
 from reachcli.graph import output
 from reachcli.load import load_value_function
 from reachcli.model import ModelConfig
-from reachcli.stages.common import build_system, one_player, resolve_device
+from reachcli.stages.common import build_system, resolve_device
+from systems.base import System
 
 METHODS = ("proposed", "vanilla", "distillation", "neural_cbf")
 NEEDS = {"proposed": ("verify",), "neural_cbf": ("bootstrap",)}  # the case's stages a row reads
@@ -125,12 +126,20 @@ def _train_barrier(cfg: Config, system, model, safe: torch.Tensor, settings: dic
     return float(resume["seconds"] if resume else 0.0) + time.perf_counter() - t0
 
 
+def cbf_refusal(system: System) -> str | None:
+    """Why the neural CBF row does not apply to ``system`` (None where it does: an avoid problem, no disturbance)."""
+    if system.mode != "avoid":
+        return f"a CBF is an avoid construct; {system.name} is a {system.mode} problem"
+    if system.disturbance_dim:
+        return f"{system.name} is a game (it has a disturbance); the neural CBF is trained and judged without one"
+    return None
+
+
 def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
     """Train the barrier on the case's labels (safe: full-horizon MPC labels above 0), then judge {h > 0}."""
     system = build_system(cfg)
-    if system.mode != "avoid":
-        raise ReachError(f"compare: a CBF is an avoid construct; {system.name} is a {system.mode} problem")
-    one_player(system, "compare", "the neural CBF is trained and judged without a disturbance")
+    if (why := cbf_refusal(system)) is not None:
+        raise ReachError(f"compare: {why}")
     labels = read_labels(base / output("bootstrap"), system)
     t, v = torch.as_tensor(labels.t), torch.as_tensor(labels.v)
     safe = torch.as_tensor(labels.x)[(v > 0) & (t <= 0.1 * float(system.horizon))].to(device)
@@ -193,8 +202,10 @@ def compare(make_config: Callable[[list[str]], Config], base: str | Path, method
         raise ArgumentError("methods", f"{bad}: expected some of {list(METHODS)}")
     cfg = make_config([])
     system = build_system(cfg)
-    if (system.mode != "avoid" or system.disturbance_dim) and "neural_cbf" in names and methods is None:
-        names.remove("neural_cbf")  # as in the paper: no CBF row for a reach problem (nor for a game)
+    not_run = {}
+    if (why := cbf_refusal(system)) is not None and "neural_cbf" in names and methods is None:
+        names.remove("neural_cbf")  # as in the paper: no CBF row for a reach problem (nor for a game); the table says
+        not_run["neural_cbf"] = why
     device = resolve_device(cfg.device)
     truth = graph.has_truth(cfg, case)
     needs = [s for name in names for s in NEEDS.get(name, ())] + (["ground-truth"] if truth else [])
@@ -222,7 +233,7 @@ def compare(make_config: Callable[[list[str]], Config], base: str | Path, method
                                    float(load_checkpoint(model).get("seconds", 0.0)), device, g))
     merged = _merge(base / "compare.json", rows, cfg)
     table = {**provenance(cfg, "compare", [r["model"] for r in merged]), "budget_steps": budget(cfg),
-             "slice": next(iter(cfg.verify.slices), None), "rows": merged}
+             "slice": next(iter(cfg.verify.slices), None), "rows": merged, **({"not_run": not_run} if not_run else {})}
     if gt is not None and cfg.verify.slices and (base / output("bootstrap")).exists():
         table["figure"] = str(figure(cfg, base, table, gt, base / "plots" / "compare_fig3.png"))
     write_json(base / "compare.json", table)
@@ -275,6 +286,7 @@ def format_table(table: dict) -> str:
                  *([f"{_pct(r['slice_learned'])} / {_pct(r['slice_recovered'])}"] if sl else []), mse,
                  _pct(r["rollout_failure_rate"]), f"{r['train_seconds']:.0f}"]
         lines.append("| " + " | ".join(cells) + " |")
+    lines += [f"\n{name}: not run: {why}" for name, why in table.get("not_run", {}).items()]
     return "\n".join(lines)
 
 
