@@ -62,6 +62,10 @@ class MPCConfig:
     # cost over this many random disturbance sequences per state (box corners, switching on 4 blocks); refinement
     # plays the learned value's d* instead. Costs K times the rollouts of a one-player MPC.
     disturbance_samples: PosInt = 4
+    # a game's refinement: "learned" plays the learned value's d* (MADR's opponent: a network gradient for each of
+    # the B x N samples at every MPC step, minutes per refinement on a CPU core); "sampled" the worst of the K
+    # sampled sequences again, with the value as the warm start's terminal cost
+    refine_opponent: Literal["learned", "sampled"] = "learned"
 
 
 @dataclass

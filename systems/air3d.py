@@ -58,3 +58,8 @@ class Air3D(ControlAffineSystem):
 
     def obstacles_2d(self, xdim: str, ydim: str) -> list[tuple[float, float, float]]:
         return [(0.0, 0.0, self.radius)] if {xdim, ydim} == {"x", "y"} else []
+
+    def nominal_controller(self):
+        """The evader flying straight ahead (u = 0): the safety filter's test controller, which a pursuer that
+        turns after it (the episodes' opponent) catches from much of the safe set."""
+        return lambda t, x: torch.zeros((x.shape[0], 1), dtype=x.dtype, device=x.device)

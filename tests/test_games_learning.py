@@ -205,6 +205,26 @@ def test_refinement_labels_play_the_values_disturbance(air3d_truth, monkeypatch)
     assert float(gap.max()) < 0.1 and float(gap.mean()) < 0.05
 
 
+def test_refinement_can_play_the_sampled_opponents_instead(air3d_truth, monkeypatch):
+    """``mpc.refine_opponent: sampled``: the refinement's rollouts play the K sampled sequences (no network gradient
+    per sample and step), the value only as the warm start's terminal cost and the policy; its labels then stand
+    to V as gen-mpc's do (measured here: within 0.2 above V at most)."""
+    s = get_system("air3d")
+    monkeypatch.setattr(ValueFunction, "disturbance", lambda *a: pytest.fail("d* asked for"))
+    drawn = []
+    orig = mpc.sample_disturbances
+
+    def spy(system, shape, *a, **k):
+        drawn.append(shape)
+        return orig(system, shape, *a, **k)
+
+    monkeypatch.setattr(mpc, "sample_disturbances", spy)
+    cfg = MPCConfig(num_states=30, batch_size=30, samples=16, iterations=4, dt=0.02, refine_opponent="sampled")
+    gap = _gap(s, air3d_truth, cfg, value_fn=air3d_truth, t_switch=0.0, horizon=1.0)
+    assert drawn == [(30, cfg.disturbance_samples)]
+    assert gap.numel() == 30 and float(gap.max()) < 0.2
+
+
 # ---- verification's opponents -----------------------------------------------------------------------
 class Exact(ValueFunction):
     """The drift game's V = |x| - 0.2 - 0.5 (T - t) (gradient by autograd)."""

@@ -19,7 +19,9 @@ Games and reach-avoid. A reach_avoid label is the path cost (:meth:`System.path_
 optimised against an opponent: before a value exists (gen-mpc), the worst of ``mpc.disturbance_samples`` = K
 random disturbance sequences (:func:`reachcli.rollout.sample_disturbances`, drawn once per state and kept for
 all R iterations), each control sample scored by its worst cost over the K; once a value exists (refinement),
-the learned value's d* = ``optimal_disturbance(x, grad V)`` as a feedback opponent (as MADR does). The label
+the learned value's d* = ``optimal_disturbance(x, grad V)`` as a feedback opponent (as MADR does), or, with
+``mpc.refine_opponent: sampled`` (a CPU's budget: d* costs a network gradient per sample and step), the K sampled
+sequences again, the value then serving as the warm start's terminal cost and policy only. The label
 is the chosen control's cost against that opponent and the stored trajectory the path it played against (the
 worst of the K). What the labels bound: one-player avoid labels are costs of a feasible control, so lower
 bounds of V (reach and reach_avoid: upper bounds); a game's label is the cost of a control against a few (or
@@ -388,7 +390,7 @@ def solve_batch(
     policy = None
     game = system.disturbance_dim > 0
     opponents = feedback = feedback_1 = None  # the sampled opponents, the learned one on [B, N, n] and on [B, n]
-    if game and value_fn is None:
+    if game and (value_fn is None or cfg.refine_opponent == "sampled"):
         opponents = sample_disturbances(system, (x0.shape[0], cfg.disturbance_samples), h_max, generator,
                                         x0.device, x0.dtype)
     elif game:
@@ -409,10 +411,14 @@ def solve_batch(
                 te = t_end.unsqueeze(1).expand(-1, n_s).reshape(-1)
                 return value_fn.value(te, clip_to_box(system, xe)).to(xe.dtype)
 
-            nominal, _ = optimize(system, x0, switch, nominal[:, : int(switch.max()) or 1], cfg, warm,
-                                  generator, terminal, disturbance=feedback)
+            h_warm = int(switch.max()) or 1
+            nominal, _ = optimize(system, x0, switch, nominal[:, :h_warm], cfg, warm, generator, terminal,
+                                  opponents=None if opponents is None else opponents[:h_warm], disturbance=feedback)
             nominal = torch.cat([nominal, nominal_controls(system, cfg, x0, h_max)[:, nominal.shape[1]:]], 1)
-        # continue the nominal with the learned policy from the switch step on
+        # continue the nominal with the learned policy from the switch step on (against the first sampled opponent
+        # where the opponents are sampled)
+        if opponents is not None:
+            feedback_1 = sequence_disturbance(system, opponents[:, :, 0])
         _, nominal = rollout_trajectory(system, x0, nominal, steps, dt, policy, t0, switch, cfg.integrator,
                                         feedback_1)
         nominal = torch.nan_to_num(nominal, nan=0.0)
