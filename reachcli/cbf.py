@@ -9,17 +9,17 @@ Sign convention: h > 0 is safe (``neural_clbf`` learns V = -h < 0 on the safe se
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
+from dataclasses import asdict
 
 import torch
 from torch import nn
 
-from reachcli import signals
 from reachcli.config import ModelConfig
+from reachcli.context import RunContext
 from reachcli.model import input_layout, sine_mlp, state_features
-from reachcli.progress import bar
-from reachcli.valuefn import ValueFunction
+from reachcli.train import ONE, Step, TrainState, loop
+from reachcli.valuefn import ValueFunction, autograd_value_and_gradient
 from systems.base import ControlAffineSystem, System
 
 # neural_clbf's NeuralCBFController: boundary eps 1e-2, safe and unsafe terms weighted 1e2, the decrease
@@ -52,26 +52,20 @@ class BarrierNetwork(nn.Module):
         """h(x), ``[B]``."""
         return self.cfg.output_scale * self.net(self.features(x)).squeeze(-1)
 
+    def config_dict(self) -> dict:
+        return asdict(self.cfg)
+
 
 def _require_avoid(system: System) -> None:
     if system.mode != "avoid" or not isinstance(system, ControlAffineSystem):
         raise ValueError(f"a CBF needs a control-affine avoid problem; {system.name} is {system.mode!r}")
 
 
-def value_and_gradient(h_model: Callable, x: torch.Tensor, create_graph: bool = False):
-    """h ``[B]`` and grad_x h ``[B, n]`` by autograd; ``create_graph`` keeps both differentiable in theta."""
-    with torch.enable_grad():
-        xg = x.detach().requires_grad_(True)
-        h = h_model(xg)
-        (g,) = torch.autograd.grad(h.sum(), xg, create_graph=create_graph)
-    return (h, g) if create_graph else (h.detach(), g.detach())
-
-
 def decrease_margin(h_model: Callable, system: System, x: torch.Tensor, alpha: float = ALPHA,
                     create_graph: bool = False) -> torch.Tensor:
     """max over the control box of grad h . f(x, u) + alpha h(x), ``[B]``: the avoid Hamiltonian at p = grad h."""
     _require_avoid(system)
-    h, g = value_and_gradient(h_model, x, create_graph)
+    h, g = autograd_value_and_gradient(h_model, x, create_graph)
     return system.hamiltonian(x, g) + alpha * h
 
 
@@ -111,71 +105,54 @@ def sample_unsafe(system: System, n: int, generator: torch.Generator, device, ma
     return torch.cat(got)[:n]
 
 
+def make_optimizer(model: nn.Module, lr: float = LR) -> torch.optim.Optimizer:
+    return torch.optim.Adam(model.parameters(), lr=lr)
+
+
 def train_cbf(
     system: System, model: nn.Module, x_safe: torch.Tensor, steps: int, lr: float = LR, batch: int = 1024,
     generator: torch.Generator | None = None, device="cpu", alpha: float = ALPHA, log: Callable | None = None,
-    log_every: int = 100, resume: dict | None = None, save: Callable[[dict], None] | None = None,
-    save_every: int = 0, progress: bool = False, **loss_kw,
+    log_every: int = 100, opt: torch.optim.Optimizer | None = None, state: TrainState | None = None,
+    ctx: RunContext = ONE, **loss_kw,
 ) -> nn.Module:
-    """Fit h by Adam: each step ``batch`` safe states drawn from ``x_safe`` (e.g. states with an MPC label
-    above 0), ``batch`` fresh failure states and ``batch`` fresh box states for the decrease condition.
+    """Fit h by Adam through :func:`reachcli.train.loop`: each step ``batch`` safe states drawn from ``x_safe``
+    (e.g. states with an MPC label above 0), ``batch`` fresh failure states and ``batch`` fresh box states for the
+    decrease condition.
 
     ``loss_kw`` passes eps and weights to :func:`cbf_loss`; ``log(step, total, parts)`` every ``log_every``
-    steps, and ``progress`` shows a bar (plain lines in a batch log) with the same numbers. ``save(state)`` gets
-    :func:`training_state` every ``save_every`` steps and when SIGINT or SIGTERM stops the loop (which then
-    raises :class:`signals.Interrupted`); ``resume`` (such a state) goes on from its step with its optimizer and
-    generator, so an interrupted run ends where an uninterrupted one does, bit for bit.
+    steps, and the context's bar shows the same numbers. ``opt`` (default: a fresh Adam at ``lr``) and ``state``
+    (default: step 0 of phase ``neural_cbf``) are a resumed run's, restored by the caller with the generator, so
+    an interrupted run ends where an uninterrupted one does, bit for bit; ``ctx`` saves and stops it.
     """
     _require_avoid(system)
     if x_safe.shape[0] == 0:
         raise ValueError("train_cbf needs at least one safe state")
     x_safe = x_safe.to(device=device, dtype=torch.float32)
-    opt = torch.optim.Adam(model.parameters(), lr=lr)
-    first, base_seconds = 0, 0.0
-    if resume is not None:
-        model.load_state_dict(resume["model"])
-        opt.load_state_dict(resume["optimizer"])
-        if generator is not None:
-            generator.set_state(resume["generator"])
-        first, base_seconds = int(resume["step"]), float(resume.get("seconds", 0.0))
+    opt = opt if opt is not None else make_optimizer(model, lr)
+    state = state if state is not None else TrainState(phase="neural_cbf")
     gen_device = generator.device if generator is not None else "cpu"
-    start = time.perf_counter()
 
-    def state(step: int) -> dict:
-        return training_state(model, opt, generator, step, base_seconds + time.perf_counter() - start)
+    def step(st: TrainState) -> Step:
+        k = st.step
+        idx = torch.randint(x_safe.shape[0], (batch,), generator=generator, device=gen_device).to(device)
+        x_unsafe = sample_unsafe(system, batch, generator, device)
+        x_dec = system.sample_states(batch, generator, device=device)
+        total, parts = cbf_loss(model, system, x_safe[idx], x_unsafe, x_dec, alpha=alpha, **loss_kw)
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        opt.step()
+        st.step += 1
+        if not (k % log_every == 0 or k == steps - 1):
+            return Step()
+        loss, vals = float(total.detach()), {name: float(v.detach()) for name, v in parts.items()}
+        if log is not None:
+            log(k, loss, vals)
+        return Step(report=lambda rate: {"loss": f"{loss:.4g}", "safe": f"{vals['safe']:.3g}",
+                                         "unsafe": f"{vals['unsafe']:.3g}", "decrease": f"{vals['decrease']:.3g}",
+                                         "steps_s": f"{rate:.1f}"})
 
-    with bar("neural_cbf", steps, show=progress) as pb, signals.deferred():
-        for k in range(first, steps):
-            idx = torch.randint(x_safe.shape[0], (batch,), generator=generator, device=gen_device).to(device)
-            x_unsafe = sample_unsafe(system, batch, generator, device)
-            x_dec = system.sample_states(batch, generator, device=device)
-            total, parts = cbf_loss(model, system, x_safe[idx], x_unsafe, x_dec, alpha=alpha, **loss_kw)
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            opt.step()
-            if (log is not None or progress) and (k % log_every == 0 or k == steps - 1):
-                loss, vals = float(total.detach()), {name: float(v.detach()) for name, v in parts.items()}
-                if log is not None:
-                    log(k, loss, vals)
-                if progress:
-                    rate = (k + 1 - first) / max(time.perf_counter() - start, 1e-9)
-                    pb.update(k + 1, loss=f"{loss:.4g}", safe=f"{vals['safe']:.3g}",
-                              unsafe=f"{vals['unsafe']:.3g}", decrease=f"{vals['decrease']:.3g}",
-                              steps_s=f"{rate:.1f}")
-            sig = signals.take()
-            if save is not None and (sig or (save_every and (k + 1) % save_every == 0 and k + 1 < steps)):
-                save(state(k + 1))
-            if sig:
-                kept = "; the same command resumes from its checkpoint" if save is not None else ""
-                raise signals.Interrupted(sig, f"neural_cbf stopped at step {k + 1} of {steps}{kept}")
+    loop(step, state, steps, ctx, "neural_cbf", model, opt, None, generator)
     return model
-
-
-def training_state(model: nn.Module, opt: torch.optim.Optimizer, generator: torch.Generator | None, step: int,
-                   seconds: float) -> dict:
-    """What :func:`train_cbf` resumes from: tensors and plain data only (loads with ``weights_only=True``)."""
-    return {"step": step, "seconds": seconds, "model": model.state_dict(), "optimizer": opt.state_dict(),
-            "generator": generator.get_state() if generator is not None else None}
 
 
 class CBFValueFunction(ValueFunction):
@@ -202,8 +179,8 @@ class CBFValueFunction(ValueFunction):
 
     def gradient(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         _, x = self._check(t, x, self.system.state_dim)
-        return self._chunks(lambda b: value_and_gradient(self.model, b)[1], x)
+        return self._chunks(lambda b: autograd_value_and_gradient(self.model, b)[1], x)
 
     def value_and_gradient(self, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         _, x = self._check(t, x, self.system.state_dim)
-        return value_and_gradient(self.model, x.to(torch.float32))
+        return autograd_value_and_gradient(self.model, x.to(torch.float32))

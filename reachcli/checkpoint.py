@@ -7,7 +7,7 @@ state, the system and the config, so a phase stopped anywhere and resumed gives 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -17,25 +17,11 @@ from reachcli.config import Config, ModelConfig
 from reachcli.errors import ReachError
 from reachcli.files import atomic_buffer
 from reachcli.model import ValueNetwork, build_model
+from reachcli.train import TrainState
 from systems import get_system
 from systems.base import System
 
 FORMAT = 1
-
-
-@dataclass
-class TrainState:
-    """What a step needs besides the config; saved whole in every checkpoint."""
-
-    phase: str
-    step: int = 0  # steps done in this phase
-    lam: float = 1.0
-    refinements: int = 0  # refinements done (or, with pending_refine, handed to a refine job)
-    pending_refine: bool = False  # the segment stopped where a refinement is due; its labels come next
-    labels_path: str = ""  # the label set in use
-    history: list = field(default_factory=list)  # (phase, steps) of the phases before this one
-    seconds: float = 0.0  # wall time spent in this phase's steps, over all resumes
-    parents: list = field(default_factory=list)  # the artifacts this phase started from
 
 
 def partial_path(out: str | Path) -> Path:
@@ -50,9 +36,11 @@ def metrics_path(out: str | Path) -> Path:
 
 
 def save_checkpoint(path: str | Path, model: ValueNetwork, opt: torch.optim.Optimizer, sched, state: TrainState,
-                    gen: torch.Generator, config: Config, system: System, stage_digest: str) -> Path:
+                    gen: torch.Generator, config: Config, system: System, stage_digest: str,
+                    extra: dict | None = None) -> Path:
     """Plain data only, written atomically; ``stage_digest`` is the hash of the config sections the stage
-    reads (a resumed run must match it)."""
+    reads (a resumed run must match it). The value network's and the barrier's (:class:`reachcli.cbf.
+    BarrierNetwork`, whose ``extra`` says ``network: barrier`` and holds its settings) alike."""
     payload = {
         "format": FORMAT,
         "kind": "checkpoint",
@@ -83,6 +71,7 @@ def save_checkpoint(path: str | Path, model: ValueNetwork, opt: torch.optim.Opti
         "stage_digest": stage_digest,
         "seed": config.seed,
         **runtime(),
+        **(extra or {}),
     }
     with atomic_buffer(path) as buf:
         torch.save(payload, buf)
@@ -108,6 +97,8 @@ def load_checkpoint(path: str | Path) -> dict:
 
 def network(ck: dict, device="cpu") -> ValueNetwork:
     """The checkpoint's network in eval mode, its system rebuilt from the recorded name and parameters."""
+    if ck.get("network", "value") != "value":
+        raise ReachError(f"a {ck['network']} checkpoint (of the neural CBF baseline) is not a value network")
     try:
         system = get_system(ck["system"], ck.get("system_params") or {})
     except ValueError as e:

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 import torch
 
+from reachcli.context import slices
 from reachcli.errors import ReachError
 
 TIMEOUT = datetime.timedelta(hours=2)  # a refinement or relabelling on one rank can take this long
@@ -71,10 +72,7 @@ def share(n: int, pieces: int = 1) -> list[slice]:
     """This rank's ``pieces`` slices of a global batch of ``n``: the batch is cut into K x pieces near-equal
     parts in order (as ``torch.tensor_split``), and rank r holds parts r x pieces .. (r + 1) x pieces - 1.
     K = 1 with pieces = k and K = k with pieces = 1 cut the batch the same way."""
-    k, r = world(), rank()
-    total = k * pieces
-    bounds = [n * i // total for i in range(total + 1)]
-    return [slice(bounds[i], bounds[i + 1]) for i in range(r * pieces, (r + 1) * pieces)]
+    return slices(n, pieces, rank(), world())
 
 
 def mine(count: int) -> range:

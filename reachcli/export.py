@@ -47,6 +47,7 @@ from torch.fx.experimental.proxy_tensor import make_fx
 from reachcli import __version__, files
 from reachcli.checkpoint import load_checkpoint, network
 from reachcli.errors import ArgumentError, ReachError
+from reachcli.valuefn import network_value_and_gradient
 
 FORMAT = 1
 META = "reach.json"  # the metadata's name among the archive's extra files
@@ -73,8 +74,7 @@ def export_program(checkpoint: str | Path, out: str | Path, example_batch: int =
     t, x = _examples(system, example_batch)
 
     def value_and_gradient(t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        v, _, dvdx = model.value_and_grads(t, x, create_graph=False)
-        return v, dvdx
+        return network_value_and_gradient(model, t, x)  # the program: valuefn's rule for a network
 
     try:  # the system's tensors (an SDF grid) are real, not fake: they become the program's constants
         graph = make_fx(value_and_gradient, tracing_mode="symbolic", _allow_non_fake_inputs=True)(t, x)

@@ -36,16 +36,10 @@ import torch
 from reachcli.config import MPCConfig
 from reachcli.labels import mpc
 from reachcli.rollout import clip_to_box, sample_disturbances, step
+from reachcli.valuefn import value_and_gradient
 from systems.base import ControlAffineSystem, System
 
 KINDS = ("none", "switch", "blend", "lookahead")
-
-
-def value_and_gradient(vf, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """V ``[B]`` and grad_x V ``[B, n]``; a network gives both from one pass (its written-out input gradient)."""
-    if hasattr(vf, "value_and_gradient"):
-        return vf.value_and_gradient(t, x)
-    return vf.value(t, x), vf.gradient(t, x)
 
 
 def half_space(system: System, x: torch.Tensor, p: torch.Tensor, level: torch.Tensor,

@@ -9,27 +9,37 @@ checkpoint, so a phase stopped anywhere and resumed gives the same weights.
 
 from __future__ import annotations
 
-import contextlib
-import json
 import math
-import signal
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from reachcli import distributed, files, losses, signals
+from reachcli import losses
 from reachcli.artifacts import LabelSet
-from reachcli.checkpoint import TrainState, save_checkpoint
 from reachcli.config import Config
+from reachcli.context import RunContext
 from reachcli.errors import ReachError
-from reachcli.graph import stage_digest
 from reachcli.model import ValueNetwork, micro_batches
-from reachcli.progress import bar
 from systems.base import System
+
+
+@dataclass
+class TrainState:
+    """What a step needs besides the config; saved whole in every checkpoint."""
+
+    phase: str
+    step: int = 0  # steps done in this phase
+    lam: float = 1.0
+    refinements: int = 0  # refinements done (or, with pending_refine, handed to a refine job)
+    pending_refine: bool = False  # the segment stopped where a refinement is due; its labels come next
+    labels_path: str = ""  # the label set in use
+    history: list = field(default_factory=list)  # (phase, steps) of the phases before this one
+    seconds: float = 0.0  # wall time spent in this phase's steps, over all resumes
+    parents: list = field(default_factory=list)  # the artifacts this phase started from
 
 
 class Labels:
@@ -134,20 +144,24 @@ class StepResult:
     stop: int = 0  # under torchrun: a signal held by some rank before this step's all-reduce (its number)
 
 
-def _pieces(arrays: tuple[torch.Tensor, ...], k: int) -> list[tuple[float, tuple[torch.Tensor, ...]]]:
+def _pieces(arrays: tuple[torch.Tensor, ...], k: int, ctx: RunContext) -> list[tuple[float, tuple[torch.Tensor, ...]]]:
     """This rank's micro-batches of a global batch, each with its share of the whole (weights sum to 1 over
     all ranks, so the summed gradients are those of the global mean loss)."""
     n = int(arrays[0].shape[0])
     return [(float(sl.stop - sl.start) / n, tuple(a[sl] for a in arrays))
-            for sl in distributed.share(n, k) if sl.stop > sl.start]
+            for sl in ctx.share(n, k) if sl.stop > sl.start]
+
+
+ONE = RunContext()  # one quiet process: what a step needs where no stage built a context
 
 
 def train_step(model: ValueNetwork, opt: torch.optim.Optimizer, config: Config, state: TrainState,
-               labels: Labels | None, t_lo: float, g: torch.Generator) -> StepResult:
+               labels: Labels | None, t_lo: float, g: torch.Generator, ctx: RunContext = ONE) -> StepResult:
     """One step of Alg. 2 (pretrain: data only; curriculum/finetune: PDE + lambda data, lambda updated).
 
     The global batch is drawn whole on every rank; each rank computes the gradients of its slices, and
-    one all-reduce sums the PDE and data gradients (separately: lambda's rule needs both) and the losses.
+    one all-reduce (``ctx.all_reduce``) sums the PDE and data gradients (separately: lambda's rule needs both)
+    and the losses.
     """
     system = model.system
     tc = config.train
@@ -166,14 +180,14 @@ def train_step(model: ValueNetwork, opt: torch.optim.Optimizer, config: Config, 
     g_pde = [torch.zeros_like(p) for p in params]
     g_data = [torch.zeros_like(p) for p in params]
     totals = torch.zeros(4, dtype=torch.float64, device=device)  # pde, data, fp, a held signal
-    for w, (t_p, x_p) in _pieces(pde_pts, k_pde) if pde_pts is not None else []:
+    for w, (t_p, x_p) in _pieces(pde_pts, k_pde, ctx) if pde_pts is not None else []:
         v, dvdt, dvdx = model.value_and_grads(t_p, x_p)
         lp = losses.pde_loss(losses.pde_residual(system, x_p, v, dvdt, dvdx)) * w
         for acc, gr in zip(g_pde, torch.autograd.grad(lp, params, allow_unused=True), strict=True):
             if gr is not None:
                 acc.add_(gr)
         totals[0] += lp.detach()
-    for w, (t_d, x_d, y_d) in _pieces(batch, k_data) if batch is not None else []:
+    for w, (t_d, x_d, y_d) in _pieces(batch, k_data, ctx) if batch is not None else []:
         v_d = model(t_d, x_d)
         if phase == "finetune":
             ld = losses.finetune_loss(system, v_d, y_d, config.finetune.lambda_fp, tc.loss) * w
@@ -184,9 +198,9 @@ def train_step(model: ValueNetwork, opt: torch.optim.Optimizer, config: Config, 
             if gr is not None:
                 acc.add_(gr)
         totals[1] += ld.detach()
-    if distributed.active():
-        totals[3] = float(signals.held() or 0)
-        *reduced, totals = distributed.all_reduce_sum([*g_pde, *g_data, totals])
+    if ctx.world > 1:
+        totals[3] = float(ctx.held() or 0)
+        *reduced, totals = ctx.all_reduce([*g_pde, *g_data, totals])
         g_pde, g_data = reduced[:len(params)], reduced[len(params):]
     pde, data, fp, stop = (float(v) for v in totals.cpu())
     rule = config.finetune if phase == "finetune" else config.curriculum  # each phase's lambda keys
@@ -203,37 +217,39 @@ def train_step(model: ValueNetwork, opt: torch.optim.Optimizer, config: Config, 
     return StepResult(loss=pde + lam * data, pde=pde, data=data, lam=state.lam, fp=fp, stop=int(stop))
 
 
-class MetricsLog:
-    """JSON lines beside a checkpoint; on resume, lines past the resumed step are dropped."""
+@dataclass
+class Step:
+    """What one step of a loop tells the loop: ``report(rate)`` (None: nothing to show this step) gives the
+    progress bar's numbers, ``keep`` asks for a checkpoint whatever the cadence, ``held`` is a signal some rank
+    held before the step's all-reduce (0: none)."""
 
-    def __init__(self, path: Path, phase: str, resume_step: int) -> None:
-        self.path = path
-        if not distributed.is_main():  # rank 0 keeps the log of a data-parallel run
-            return
-        kept = []
-        if path.exists():
-            for line in path.read_text().splitlines():
-                try:
-                    rec = json.loads(line)
-                except ValueError:
-                    continue
-                if rec.get("phase") != phase or rec.get("step", 0) <= resume_step:
-                    kept.append(line)
-        files.write_text(path, "".join(ln + "\n" for ln in kept))
-
-    def write(self, **rec) -> None:
-        files.append_line(self.path, json.dumps(rec))
+    report: Callable[[float], dict] | None = None
+    keep: bool = False
+    held: int = 0
 
 
-@contextlib.contextmanager
-def _kept(partial: Path, phase: str, saved: list[int]) -> Iterator[None]:
-    """An interrupt of long work between checkpoints says which checkpoint a rerun resumes from."""
-    try:
-        yield
-    except signals.Interrupted as e:
-        if e.kept is None and partial.exists():
-            e.kept = f"kept {partial} at {phase} step {saved[0]}; the same command resumes from it"
-        raise
+def loop(step: Callable[[TrainState], Step], state: TrainState, end: int, ctx: RunContext, name: str,
+         model, opt, sched, gen) -> TrainState:
+    """The one training loop: ``step(state)`` (which advances ``state.step`` by one) until ``state.step`` is
+    ``end``; the wall time in ``state.seconds``, the bar, and ``ctx.save(model, opt, sched, state, gen)`` on the
+    context's cadence, where a step asks, at the end and before a stop (a signal ``ctx.stop`` returns, which
+    then raises ``ctx.interrupt``). A loop with nothing left to do saves its input's state."""
+    start, first, base_seconds = time.perf_counter(), state.step, state.seconds
+    with ctx.bar(name, end) as pb, ctx.guard():
+        while state.step < end:
+            out = step(state)
+            state.seconds = base_seconds + time.perf_counter() - start
+            if out.report is not None:
+                rate = (state.step - first) / max(time.perf_counter() - start, 1e-9)
+                pb.update(state.step, **out.report(rate))
+            sig = ctx.stop(out.held)
+            if ctx.save is not None and (ctx.due(state.step) or out.keep or state.step == end or sig):
+                ctx.save(model, opt, sched, state, gen)
+            if sig:
+                raise ctx.interrupt(sig, f"at {name} step {state.step} of {end}")
+    if first >= end and ctx.save is not None:  # nothing to do (zero steps): the output is the input's state
+        ctx.save(model, opt, sched, state, gen)
+    return state
 
 
 def run_phase(
@@ -246,75 +262,59 @@ def run_phase(
     gen: torch.Generator,
     labels: Labels | None,
     end_step: int,
-    partial: Path,
-    metrics: MetricsLog,
+    partial: Path | str,
+    metrics: Callable[..., None] | None = None,
     refine_hook: Callable[[float, TrainState], Labels] | None = None,
     relabel_hook: Callable[[TrainState], Labels] | None = None,
+    ctx: RunContext = ONE,
 ) -> tuple[TrainState, Labels | None]:
-    """Steps ``state.step .. end_step`` of one phase, with checkpoints, metrics, refinement and NaN guards.
+    """Steps ``state.step .. end_step`` of one phase through :func:`loop`, with metrics, refinement and NaN guards.
 
     At a refinement step the hook makes new labels; at ``end_step`` itself it is not called: the
     segment stops with ``pending_refine`` set, for a separate ``refine`` job (cluster pipelines).
+    ``metrics(**record)`` gets a record every ``train.log_every`` steps (on the main rank); ``partial`` names the
+    last good checkpoint in an error.
     """
     tc = config.train
     big_t = float(system.horizon)
-    digest = stage_digest(config, state.phase)
     due = set(refine_steps(config, big_t)) if state.phase == "curriculum" else set()
-    start = time.perf_counter()
-    first = state.step
-    base_seconds = state.seconds
-    saved = [first]
+    current = [labels]
 
-    def checkpoint() -> None:
-        if distributed.is_main():
-            save_checkpoint(partial, model, opt, sched, state, gen, config, system, digest)
-        saved[0] = state.step
-
-    distributed.broadcast_parameters(model)
-    with bar(state.phase, end_step, show=distributed.is_main()) as pb, signals.deferred():
-        while state.step < end_step:
-            t_lo = window_start(config, state.phase, state.step, big_t)
-            res = train_step(model, opt, config, state, labels, t_lo, gen)
-            if not all(math.isfinite(v) for v in (res.loss, res.pde, res.data, res.lam)):
-                raise ReachError(f"{state.phase}: the loss became non-finite at step {state.step + 1} "
-                                 f"(loss {res.loss}, lambda {res.lam}); the last good checkpoint is {partial}")
-            if sched is not None:
-                sched.step()
-            state.step += 1
-            t_now = window_start(config, state.phase, state.step, big_t)
-            refined = state.step in due
-            if refined:
-                if state.step < end_step:
-                    if refine_hook is not None:
-                        with _kept(partial, state.phase, saved), signals.immediate():
-                            labels = refine_hook(t_now, state)
-                else:
-                    state.pending_refine = True
-                    state.refinements += 1
-            if relabel_hook is not None and state.step % config.finetune.relabel_every == 0 and state.step < end_step:
-                with _kept(partial, state.phase, saved), signals.immediate():
-                    labels = relabel_hook(state)
-            done = state.step - first
-            state.seconds = base_seconds + time.perf_counter() - start
-            rate = done / max(time.perf_counter() - start, 1e-9)
-            if distributed.is_main() and (state.step % tc.log_every == 0 or state.step == end_step or refined):
-                extra = {}
-                if model.x_mid.device.type == "cuda":
-                    extra["gpu_mib"] = torch.cuda.max_memory_allocated(model.x_mid.device) / 2**20
-                metrics.write(phase=state.phase, step=state.step, loss=res.loss, pde=res.pde, data=res.data,
-                              lam=res.lam, fp=res.fp, window=t_now, lr=opt.param_groups[0]["lr"],
-                              steps_per_s=rate, refinements=state.refinements, **extra)
-                pb.update(state.step, loss=f"{res.loss:.4g}", pde=f"{res.pde:.3g}", data=f"{res.data:.3g}",
-                          lam=f"{res.lam:.3g}", t=f"{t_now:.3f}", steps_s=f"{rate:.1f}")
-            if distributed.active():  # every rank stops after the step in which some rank held a signal
-                sig = (signals.take() or int(signal.SIGTERM)) if res.stop else None
+    def step(st: TrainState) -> Step:
+        t_lo = window_start(config, st.phase, st.step, big_t)
+        res = train_step(model, opt, config, st, current[0], t_lo, gen, ctx)
+        if not all(math.isfinite(v) for v in (res.loss, res.pde, res.data, res.lam)):
+            raise ReachError(f"{st.phase}: the loss became non-finite at step {st.step + 1} "
+                             f"(loss {res.loss}, lambda {res.lam}); the last good checkpoint is {partial}")
+        if sched is not None:
+            sched.step()
+        st.step += 1
+        t_now = window_start(config, st.phase, st.step, big_t)
+        refined = st.step in due
+        if refined:
+            if st.step < end_step:
+                if refine_hook is not None:
+                    current[0] = refine_hook(t_now, st)
             else:
-                sig = signals.take()
-            if state.step % tc.checkpoint_every == 0 or refined or state.step == end_step or sig:
-                checkpoint()
-            if sig:
-                raise signals.Interrupted(sig, f"kept {partial} at {state.phase} step {state.step} of {end_step}; "
-                                               "the same command resumes from it")
-    if first >= end_step and distributed.is_main():  # nothing to do (zero steps): the output is the input's state
-        save_checkpoint(partial, model, opt, sched, state, gen, config, system, digest)
-    return state, labels
+                st.pending_refine = True
+                st.refinements += 1
+        if relabel_hook is not None and st.step % config.finetune.relabel_every == 0 and st.step < end_step:
+            current[0] = relabel_hook(st)
+
+        def report(rate: float) -> dict:
+            extra = {}
+            if model.x_mid.device.type == "cuda":
+                extra["gpu_mib"] = torch.cuda.max_memory_allocated(model.x_mid.device) / 2**20
+            if metrics is not None:
+                metrics(phase=st.phase, step=st.step, loss=res.loss, pde=res.pde, data=res.data, lam=res.lam,
+                        fp=res.fp, window=t_now, lr=opt.param_groups[0]["lr"], steps_per_s=rate,
+                        refinements=st.refinements, **extra)
+            return {"loss": f"{res.loss:.4g}", "pde": f"{res.pde:.3g}", "data": f"{res.data:.3g}",
+                    "lam": f"{res.lam:.3g}", "t": f"{t_now:.3f}", "steps_s": f"{rate:.1f}"}
+
+        show = ctx.is_main and (st.step % tc.log_every == 0 or st.step == end_step or refined)
+        return Step(report=report if show else None, keep=refined, held=res.stop)
+
+    ctx.broadcast(model)
+    loop(step, state, end_step, ctx, state.phase, model, opt, sched, gen)
+    return state, current[0]

@@ -19,6 +19,30 @@ from reachcli.rollout import closed_loop_step
 from systems.base import System
 
 
+def autograd_value_and_gradient(fn, x: torch.Tensor, create_graph: bool = False):
+    """``fn(x)`` ``[B]`` and its gradient in x ``[B, n]`` by autograd, for any differentiable x -> V (a barrier,
+    an interpolant at a fixed t); ``create_graph`` keeps both differentiable in the parameters (a loss)."""
+    with torch.enable_grad():
+        xg = x.detach().requires_grad_(True)
+        v = fn(xg)
+        (g,) = torch.autograd.grad(v.sum(), xg, create_graph=create_graph)
+    return (v, g) if create_graph else (v.detach(), g.detach())
+
+
+def network_value_and_gradient(model, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A value network's V and grad_x V from one pass of its written-out input gradient (no autograd graph)."""
+    v, _, g = model.value_and_grads(t, x, create_graph=False)
+    return v, g
+
+
+def value_and_gradient(vf, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """V ``[B]`` and grad_x V ``[B, n]`` of any value function (one that has only ``value`` and ``gradient``
+    too); a network gives both from one pass."""
+    if hasattr(vf, "value_and_gradient"):
+        return vf.value_and_gradient(t, x)
+    return vf.value(t, x), vf.gradient(t, x)
+
+
 class ValueFunction:
     """The interface; ``safe_control`` (Eq. 6) follows from ``gradient`` the same way for every kind."""
 
@@ -33,9 +57,7 @@ class ValueFunction:
     def gradient(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """grad_x V by autograd through :meth:`value` (for interpolants: piecewise constant within a cell)."""
         x = torch.as_tensor(x, device=self.device)
-        with torch.enable_grad():
-            xg = x.detach().to(torch.float64).requires_grad_(True)
-            (g,) = torch.autograd.grad(self.value(t, xg).sum(), xg)
+        _, g = autograd_value_and_gradient(lambda xg: self.value(t, xg), x.to(torch.float64))
         return g.to(x.dtype)
 
     def value_and_gradient(self, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -165,11 +187,7 @@ class NetworkValueFunction(ValueFunction):
         return self._chunks(self.model.input_gradient, t, x)
 
     def value_and_gradient(self, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        def both(a, b):
-            v, _, g = self.model.value_and_grads(a, b, create_graph=False)
-            return v, g
-
-        return self._chunks(both, t, x)
+        return self._chunks(lambda a, b: network_value_and_gradient(self.model, a, b), t, x)
 
     def _control(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Eq. 6 of one chunk from the gradient alone."""

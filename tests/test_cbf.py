@@ -5,9 +5,10 @@ import pytest
 import torch
 from toy_systems import DoubleIntegrator, Pendulum
 
-from reachcli.cbf import BarrierNetwork, CBFValueFunction, cbf_loss, decrease_margin, train_cbf, value_and_gradient
+from reachcli.cbf import BarrierNetwork, CBFValueFunction, cbf_loss, decrease_margin, make_optimizer, train_cbf
 from reachcli.config import ModelConfig
 from reachcli.rollout import rollout_costs
+from reachcli.valuefn import autograd_value_and_gradient
 
 
 def braking_barrier(x):
@@ -59,7 +60,7 @@ def test_decrease_condition_is_the_max_over_a_dense_control_grid(system):
     m = BarrierNetwork(system, ModelConfig(width=16, hidden_layers=1, omega=5.0)).double()
     x = box_states(system, 300, seed=1)
     alpha = 0.7
-    h, g = value_and_gradient(m, x)
+    h, g = autograd_value_and_gradient(m, x)
     lo, hi = system.control_bounds[0]
     us = torch.linspace(float(lo), float(hi), 401, dtype=torch.float64)  # includes both ends
     f = torch.stack([system.dynamics(x, u.expand(x.shape[0], 1)) for u in us], 1)  # [B, U, n]
@@ -120,9 +121,12 @@ def test_training_learns_a_mostly_sound_barrier():
 def test_an_interrupted_training_resumes_bit_for_bit():
     """A SIGTERM held at step 7 of 20 checkpoints and stops; the resumed run ends with the parameters of an
     uninterrupted one (optimizer moments and the generator come back too: without them the runs differ)."""
+    import copy
     import signal
 
     from reachcli import signals
+    from reachcli.stages.common import run_context
+    from reachcli.train import TrainState
 
     s = DoubleIntegrator()
     x_safe = box_states(s, 500)[:200].float()
@@ -139,19 +143,31 @@ def test_an_interrupted_training_resumes_bit_for_bit():
         if k == 6:
             signals._held.append(int(signal.SIGTERM))  # as the handler does inside signals.deferred()
 
+    def save(model, opt, sched, state, gen):  # what a checkpoint keeps of the run
+        saved.append({"model": copy.deepcopy(model.state_dict()), "optimizer": copy.deepcopy(opt.state_dict()),
+                      "rng": gen.get_state(), "state": copy.deepcopy(state)})
+
     g = torch.Generator().manual_seed(3)
     with pytest.raises(signals.Interrupted) as stop:
         train_cbf(s, fresh(), x_safe, steps=20, batch=32, generator=g, log=stop_at_7, log_every=1,
-                  save=saved.append, save_every=50)
+                  ctx=run_context(50, save, lambda where: f"kept it {where}"))
     assert stop.value.exit_code == 128 + signal.SIGTERM and "step 7 of 20" in stop.value.kept
-    assert [st["step"] for st in saved] == [7]
-    other = fresh()  # another network and generator: the checkpoint alone must carry the run on
-    resumed = train_cbf(s, other, x_safe, steps=20, batch=32, generator=torch.Generator().manual_seed(99),
-                        resume=saved[0])
+    assert [st["state"].step for st in saved] == [7]
+
+    def resume(part: dict):
+        other = fresh()  # another network and generator: the checkpoint alone must carry the run on
+        other.load_state_dict(part["model"])
+        opt = make_optimizer(other)
+        opt.load_state_dict(part["optimizer"])
+        gen = torch.Generator()
+        gen.set_state(part["rng"])
+        return train_cbf(s, other, x_safe, steps=20, batch=32, generator=gen, opt=opt,
+                         state=TrainState(**vars(part["state"])))
+
+    resumed = resume(saved[0])
     for a, b in zip(whole.parameters(), resumed.parameters(), strict=True):
         assert torch.equal(a, b)
     part = dict(saved[0])
     part["optimizer"] = torch.optim.Adam(fresh().parameters()).state_dict()  # moments lost: a different run
-    lost = train_cbf(s, fresh(), x_safe, steps=20, batch=32, generator=torch.Generator().manual_seed(99),
-                     resume=part)
+    lost = resume(part)
     assert not all(torch.equal(a, b) for a, b in zip(whole.parameters(), lost.parameters(), strict=True))

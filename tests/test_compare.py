@@ -10,8 +10,9 @@ from conftest import PIPELINE
 from reachcli import stages
 from reachcli.artifacts import read_attrs
 from reachcli.case import read_case
-from reachcli.checkpoint import load_checkpoint
+from reachcli.checkpoint import load_checkpoint, network
 from reachcli.config import load_config
+from reachcli.errors import ReachError
 from reachcli.stages import compare
 
 
@@ -152,6 +153,13 @@ def test_an_interrupted_barrier_training_resumes_from_its_partial_checkpoint(tmp
     assert said == [f"neural_cbf: resuming the interrupted run {d / 'cbf.pt.partial'} at step 33"]
     for a, b in zip(whole.parameters(), resumed.parameters(), strict=True):
         assert torch.equal(a, b)
+    assert not (d / "cbf.pt.partial").exists()  # the finished partial became cbf.pt: a checkpoint as V's
+    ck = load_checkpoint(d / "cbf.pt")
+    assert (ck["network"], ck["phase"], ck["settings"]) == ("barrier", "neural_cbf", settings)
+    assert ck["step"] == compare.budget(cfg)
+    with pytest.raises(ReachError, match="not a value network"):
+        network(ck)
+    (d / "cbf.pt").replace(d / "cbf.pt.partial")
     settings["lr"] = 2 * settings["lr"]  # the partial on disk now has other settings
     said.clear()
     train(d, said.append)

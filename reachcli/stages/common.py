@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import signal
+from collections.abc import Callable
+
 import torch
 
+from reachcli import distributed, progress, signals
 from reachcli.config import Config, check_for_system
+from reachcli.context import RunContext
 from reachcli.errors import ReachError
 from systems import get_system
 from systems.base import System
@@ -25,3 +30,26 @@ def resolve_device(name: str) -> torch.device:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ReachError(f"device {name!r}: CUDA is not available on this machine")
     return torch.device(name)
+
+
+def run_context(checkpoint_every: int = 0, save: Callable | None = None, kept: Callable[[str], str] | None = None,
+                name: str = "") -> RunContext:
+    """The machinery a training loop gets: rank 0's bar, SIGINT/SIGTERM held around the steps and
+    taken between them (under torchrun every rank stops after the step in which some rank held one), the
+    process group's rank, world and all-reduce, and the stage's ``save`` every ``checkpoint_every`` steps.
+    ``kept(where)`` says what a rerun resumes from after a stop ``where`` ("at pretrain step 7 of 20")."""
+    main, active = distributed.is_main(), distributed.active()
+
+    def stop(held_elsewhere: int) -> int | None:
+        if active:
+            return (signals.take() or int(signal.SIGTERM)) if held_elsewhere else None
+        return signals.take()
+
+    def interrupt(signum: int, where: str) -> BaseException:
+        return signals.Interrupted(signum, kept(where) if kept is not None else f"{name} stopped {where}")
+
+    return RunContext(bar=lambda description, total: progress.bar(description, total, show=main),
+                      guard=signals.deferred, stop=stop, held=lambda: signals.held() or 0, interrupt=interrupt,
+                      checkpoint_every=checkpoint_every, save=save, is_main=main, rank=distributed.rank(),
+                      world=distributed.world(), all_reduce=distributed.all_reduce_sum,
+                      broadcast=distributed.broadcast_parameters)

@@ -12,7 +12,8 @@ controller fails from uniform states of its own learned set (``rollout_failure_r
 
 from __future__ import annotations
 
-import time
+import hashlib
+import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -23,15 +24,16 @@ from reachcli import verify as ver
 from reachcli.artifacts import provenance, read_json, read_labels, write_json
 from reachcli.case import CaseSpec, find_config, read_case
 from reachcli.certificate import table_fields
-from reachcli.checkpoint import load_checkpoint, partial_path
+from reachcli.checkpoint import load_checkpoint, partial_path, restore, save_checkpoint, train_state
 from reachcli.config import Config
 from reachcli.errors import ArgumentError, ReachError
-from reachcli.files import atomic_buffer, exclusive_scope, write_bytes
+from reachcli.files import exclusive_scope, write_bytes
 from reachcli.files import prepare as files_prepare
 from reachcli.graph import output
 from reachcli.load import load_value_function
 from reachcli.model import ModelConfig
-from reachcli.stages.common import build_system, resolve_device
+from reachcli.stages.common import build_system, resolve_device, run_context
+from reachcli.train import TrainState
 from systems.base import System
 
 METHODS = ("proposed", "vanilla", "distillation", "neural_cbf")
@@ -102,28 +104,47 @@ def _cbf_settings(cfg: Config) -> dict:
 
 
 def _train_barrier(cfg: Config, system, model, safe: torch.Tensor, settings: dict, out: Path, device, log) -> float:
-    """Train the barrier, checkpointing to ``out``'s partial every ``train.checkpoint_every`` steps and on
-    SIGINT/SIGTERM; a partial run with the same settings is resumed. Returns the training seconds of the run."""
+    """Train the barrier through the one training loop, checkpointing (the value network's format, with
+    ``network: barrier`` and the settings) to ``out``'s partial every ``train.checkpoint_every`` steps, at the end
+    and on SIGINT/SIGTERM; a partial run with the same settings is resumed. The finished partial becomes ``out``.
+    Returns the training seconds over all resumes."""
     partial = partial_path(out)
-    resume = None
-    if partial.exists():
-        state = torch.load(partial, map_location=device, weights_only=True)
-        if state.get("settings") == settings:
-            resume = state
-            log(f"neural_cbf: resuming the interrupted run {partial} at step {state['step']}")
-        else:
-            log(f"neural_cbf: {partial} has other settings ({state.get('settings')}): starting again")
     train_g = rng.generator(device, rng.stream_seed(cfg.seed, 5001))  # apart from g: a reuse sees the same g
+    opt = cbf.make_optimizer(model, cfg.compare.cbf_lr)
+    state = TrainState(phase="neural_cbf")
+    if partial.exists():
+        ck = _barrier_checkpoint(partial)
+        if ck is not None and ck.get("settings") == settings:
+            restore(ck, model, opt, None, train_g)
+            state = train_state(ck)
+            log(f"neural_cbf: resuming the interrupted run {partial} at step {state.step}")
+        else:
+            log(f"neural_cbf: {partial} has other settings ({(ck or {}).get('settings')}): starting again")
+    digest = _digest(settings)
 
-    def save(state: dict) -> None:
-        with atomic_buffer(partial) as buf:
-            torch.save({**state, "settings": settings, "kind": "cbf-partial"}, buf)
+    def save(model_, opt_, sched_, st: TrainState, gen_) -> None:
+        save_checkpoint(partial, model_, opt_, sched_, st, gen_, cfg, system, digest,
+                        extra={"network": "barrier", "settings": settings})
 
-    t0 = time.perf_counter()
+    ctx = run_context(cfg.train.checkpoint_every, save,
+                      lambda where: f"kept {partial} {where}; the same command resumes from it")
     cbf.train_cbf(system, model, safe, budget(cfg), lr=cfg.compare.cbf_lr, batch=cfg.train.data_points,
-                  generator=train_g, device=device, alpha=cfg.compare.cbf_alpha, resume=resume, save=save,
-                  save_every=cfg.train.checkpoint_every, progress=True)
-    return float(resume["seconds"] if resume else 0.0) + time.perf_counter() - t0
+                  generator=train_g, device=device, alpha=cfg.compare.cbf_alpha, opt=opt, state=state, ctx=ctx)
+    partial.replace(out)
+    return state.seconds
+
+
+def _digest(settings: dict) -> str:
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _barrier_checkpoint(path: Path) -> dict | None:
+    """A barrier's checkpoint (None for a file of an older format, which is then trained again)."""
+    try:
+        ck = load_checkpoint(path)
+    except ReachError:
+        return None
+    return ck if ck.get("network") == "barrier" else None
 
 
 def cbf_refusal(system: System) -> str | None:
@@ -151,18 +172,16 @@ def _cbf_row(cfg: Config, base: Path, d: Path, device, g, log) -> dict:
     path = d / "cbf.pt"
     with exclusive_scope():  # one process trains it: a second one stops here, naming the first
         files_prepare(path)
-        old = torch.load(path, map_location=device, weights_only=True) if path.exists() else None
+        old = _barrier_checkpoint(path) if path.exists() else None
         if old is not None and old.get("settings") == settings:
             model.load_state_dict(old["model"])  # trained before with these settings: reuse, as the other methods
             seconds = float(old["seconds"])
         else:
             if old is not None:
                 log(f"neural_cbf: {path} was trained with other settings ({old.get('settings')}): training again")
+            elif path.exists():
+                log(f"neural_cbf: {path} is not a barrier checkpoint of this version: training again")
             seconds = _train_barrier(cfg, system, model, safe, settings, path, device, log)
-            with atomic_buffer(path) as buf:
-                torch.save({"kind": "cbf", "model": model.state_dict(), "system": cfg.system, "seconds": seconds,
-                            "settings": settings}, buf)
-            partial_path(path).unlink(missing_ok=True)
     vf = cbf.CBFValueFunction(model)
     vols = ver.volumes(system, vf, ver.Verified("empty"), cfg.verify.volume_samples, g, device)
     rate, n = _failure_rate(system, vf, cfg, g, device)
@@ -253,7 +272,7 @@ def figure(cfg: Config, base: Path, table: dict, gt: Path, out: Path) -> Path:
     for r in table["rows"]:
         if r["method"] == "neural_cbf":
             model = _barrier(cfg, system, "cpu")
-            model.load_state_dict(torch.load(r["model"], map_location="cpu", weights_only=True)["model"])
+            model.load_state_dict(load_checkpoint(r["model"])["model"])
             panels.append({"title": "neural CBF (h = 0)", "vf": cbf.CBFValueFunction(model)})
         else:
             panels.append({"title": r["method"], "vf": load_value_function(r["model"]), "delta": r["delta"]})

@@ -7,23 +7,24 @@ for the same config, and hands the steps to the one loop in :mod:`reachcli.train
 from __future__ import annotations
 
 import contextlib
+import json
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import torch
 
 from reachcli import checkpoint as ckpt
-from reachcli import distributed, files, rng, train
+from reachcli import distributed, files, rng, signals, train
 from reachcli.artifacts import read_labels, write_labels
-from reachcli.checkpoint import TrainState
 from reachcli.config import Config
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.graph import stage_digest
 from reachcli.labels import policy
 from reachcli.model import build_model
 from reachcli.progress import note
-from reachcli.stages.common import build_system, resolve_device
+from reachcli.stages.common import build_system, resolve_device, run_context
+from reachcli.train import TrainState
 from reachcli.valuefn import NetworkValueFunction
 
 
@@ -46,16 +47,76 @@ def _labels(path, system, device) -> train.Labels:
     return train.Labels(read_labels(path, system), device)
 
 
+class MetricsLog:
+    """JSON lines beside a checkpoint; on resume, lines past the resumed step are dropped."""
+
+    def __init__(self, path: Path, phase: str, resume_step: int) -> None:
+        self.path = path
+        if not distributed.is_main():  # rank 0 keeps the log of a data-parallel run
+            return
+        kept = []
+        if path.exists():
+            for line in path.read_text().splitlines():
+                try:
+                    rec = json.loads(line)
+                except ValueError:
+                    continue
+                if rec.get("phase") != phase or rec.get("step", 0) <= resume_step:
+                    kept.append(line)
+        files.write_text(path, "".join(ln + "\n" for ln in kept))
+
+    def write(self, **rec) -> None:
+        files.append_line(self.path, json.dumps(rec))
+
+
 @contextlib.contextmanager
-def _metrics(out: Path, phase: str, step: int) -> Iterator[train.MetricsLog]:
+def _metrics(out: Path, phase: str, step: int) -> Iterator[MetricsLog]:
     """The phase's metrics log; a run that fails before it kept any checkpoint leaves no log behind either."""
-    log = train.MetricsLog(ckpt.metrics_path(out), phase, step)
+    log = MetricsLog(ckpt.metrics_path(out), phase, step)
     try:
         yield log
     except BaseException:
         if distributed.is_main() and not ckpt.partial_path(out).exists() and not out.exists():
             log.path.unlink(missing_ok=True)
         raise
+
+
+def _run(config: Config, system, model, opt, sched, state: TrainState, gen, labels, end: int, out: Path,
+         refine_hook: Callable | None = None, relabel_hook: Callable | None = None) -> None:
+    """One phase's steps through :func:`reachcli.train.run_phase`, with this stage's machinery: the partial
+    checkpoint (rank 0's) on ``train.checkpoint_every``, the metrics log, signals, and hooks that a signal
+    interrupts at once (saying which checkpoint a rerun resumes from)."""
+    partial = ckpt.partial_path(out)
+    digest = stage_digest(config, state.phase)
+    saved = [state.step]
+
+    def save(model_, opt_, sched_, st: TrainState, gen_) -> None:
+        if distributed.is_main():
+            ckpt.save_checkpoint(partial, model_, opt_, sched_, st, gen_, config, system, digest)
+        saved[0] = st.step
+
+    def interruptible(hook: Callable | None) -> Callable | None:
+        """Long work between checkpoints (new labels): a signal stops it at once and says what is kept."""
+        if hook is None:
+            return None
+
+        def run(*args):
+            try:
+                with signals.immediate():
+                    return hook(*args)
+            except signals.Interrupted as e:
+                if e.kept is None and partial.exists():
+                    e.kept = f"kept {partial} at {state.phase} step {saved[0]}; the same command resumes from it"
+                raise
+
+        return run
+
+    ctx = run_context(config.train.checkpoint_every, save,
+                      lambda where: f"kept {partial} {where}; the same command resumes from it")
+    with _metrics(out, state.phase, state.step) as log:
+        train.run_phase(config, system, model, opt, sched, state, gen, labels, end, partial,
+                        log.write if distributed.is_main() else None, refine_hook=interruptible(refine_hook),
+                        relabel_hook=interruptible(relabel_hook), ctx=ctx)
 
 
 def _finish(out: Path) -> Path:
@@ -83,9 +144,7 @@ def pretrain(config: Config, inp: str | Path, out: str | Path) -> Path:
     if ck is not None:
         ckpt.restore(ck, model, opt, None, gen)
         state = ckpt.train_state(ck)
-    with _metrics(out, "pretrain", state.step) as log:
-        train.run_phase(config, system, model, opt, None, state, gen, labels, config.pretrain.steps,
-                        ckpt.partial_path(out), log)
+    _run(config, system, model, opt, None, state, gen, labels, config.pretrain.steps, out)
     return _finish(out)
 
 
@@ -149,9 +208,7 @@ def curriculum(config: Config, inp: str | Path | None, init: str | Path | None, 
         st.labels_path = str(path)
         return _labels(path, system, device)
 
-    with _metrics(out, "curriculum", state.step) as log:
-        train.run_phase(config, system, model, opt, None, state, gen, labels, end, ckpt.partial_path(out), log,
-                        refine_hook=refine_hook)
+    _run(config, system, model, opt, None, state, gen, labels, end, out, refine_hook=refine_hook)
     return _finish(out)
 
 
@@ -216,7 +273,5 @@ def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
         return train.MixedLabels(labels, _labels(pool, system, device), fc.failure_fraction)
 
     labels = relabel(state)
-    with _metrics(out, "finetune", state.step) as log:
-        train.run_phase(config, system, model, opt, sched, state, gen, labels, fc.steps, ckpt.partial_path(out), log,
-                        relabel_hook=relabel)
+    _run(config, system, model, opt, sched, state, gen, labels, fc.steps, out, relabel_hook=relabel)
     return _finish(out)
