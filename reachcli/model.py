@@ -15,7 +15,6 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
-from reachcli import distributed
 from reachcli.config import ModelConfig
 from reachcli.errors import ReachError
 from systems.base import System
@@ -76,17 +75,17 @@ AUTO_ELEMENTS = 2**21  # activations per micro-batch tensor [points, width] that
 INFERENCE_ELEMENTS = 2**19  # per [states, width] tensor of a query without autograd (NetworkValueFunction's chunks)
 
 
-def micro_batches(setting: int | str, n: int, width: int, device="cpu") -> int:
+def micro_batches(setting: int | str, n: int, width: int, device="cpu", world: int = 1) -> int:
     """This rank's micro-batches of a global batch of ``n`` points: ``setting`` itself, or for ``auto`` on a CPU
     as many as keep each micro-batch's ``[points, width]`` tensors under :data:`AUTO_ELEMENTS` (past a few MB
     the step's time per point grows by up to 2x: the caches, and fresh pages for every big tensor), split
-    over the ranks; one on a GPU."""
+    over the ``world`` ranks; one on a GPU."""
     if setting != "auto":
         return max(1, int(setting))
     if torch.device(device).type != "cpu" or n <= 0:
         return 1
     total = -(-n * width // AUTO_ELEMENTS)  # pieces of the global batch, the same whatever the ranks
-    return max(1, -(-total // distributed.world()))
+    return max(1, -(-total // world))
 
 
 # ---- the sine MLP's input gradient, written out ----------------------------------------------------

@@ -1,6 +1,8 @@
-"""One training loop for the three phases of Alg. 2: pretrain, curriculum (with refinement), finetune.
+"""One training loop (:func:`loop`) for the three phases of Alg. 2 (pretrain, curriculum with refinement,
+finetune; :func:`run_phase`) and for the neural CBF baseline (:func:`reachcli.cbf.train_cbf`).
 
-A phase runs steps ``state.step .. end``; each step draws PDE points uniform in X x [t, T] (the
+The loop and the steps take tensors, config values and a :class:`reachcli.context.RunContext`: signals,
+progress, torchrun and the checkpoint cadence come through it from the stage layer. A phase runs steps ``state.step .. end``; each step draws PDE points uniform in X x [t, T] (the
 window's start t follows the curriculum) and labels inside the window, computes the losses, updates
 lambda by the gradient-norm rule and takes an Adam step. Everything that the next step depends on
 (weights, optimiser, lambda, RNG, window, current labels) lives in :class:`TrainState` and in the
@@ -14,17 +16,20 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from reachcli import losses
-from reachcli.artifacts import LabelSet
 from reachcli.config import Config
 from reachcli.context import RunContext
 from reachcli.errors import ReachError
 from reachcli.model import ValueNetwork, micro_batches
 from systems.base import System
+
+if TYPE_CHECKING:
+    from reachcli.artifacts import LabelSet
 
 
 @dataclass
@@ -175,7 +180,7 @@ def train_step(model: ValueNetwork, opt: torch.optim.Optimizer, config: Config, 
         raise ReachError("pretrain: the label set is empty")
     n_pde = config.finetune.pde_points if phase == "finetune" and config.finetune.pde_points > 0 else tc.pde_points
     pde_pts = sample_pde(system, n_pde, t_lo, tc.time_margin, g, device) if use_pde else None
-    k_pde, k_data = (micro_batches(tc.micro_batches, n, config.model.width, device)
+    k_pde, k_data = (micro_batches(tc.micro_batches, n, config.model.width, device, ctx.world)
                      for n in (n_pde, 0 if batch is None else batch[0].shape[0]))
     g_pde = [torch.zeros_like(p) for p in params]
     g_data = [torch.zeros_like(p) for p in params]
