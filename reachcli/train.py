@@ -2,8 +2,9 @@
 finetune; :func:`run_phase`) and for the neural CBF baseline (:func:`reachcli.cbf.train_cbf`).
 
 The loop and the steps take tensors, config values and a :class:`reachcli.context.RunContext`: signals,
-progress, torchrun and the checkpoint cadence come through it from the stage layer. A phase runs steps ``state.step .. end``; each step draws PDE points uniform in X x [t, T] (the
-window's start t follows the curriculum) and labels inside the window, computes the losses, updates
+progress, torchrun and the checkpoint cadence come through it from the stage layer. A phase runs steps
+``state.step .. end``; each step draws PDE points uniform in X x [t, T] (the window's start t follows the
+curriculum) and labels inside the window, computes the losses, updates
 lambda by the gradient-norm rule and takes an Adam step. Everything that the next step depends on
 (weights, optimiser, lambda, RNG, window, current labels) lives in :class:`TrainState` and in the
 checkpoint, so a phase stopped anywhere and resumed gives the same weights.
