@@ -220,7 +220,7 @@ def test_refinement_can_play_the_sampled_opponents_instead(air3d_truth, monkeypa
 
     monkeypatch.setattr(mpc, "sample_disturbances", spy)
     cfg = MPCConfig(num_states=30, batch_size=30, samples=16, iterations=4, dt=0.02, refine_opponent="sampled")
-    gap = _gap(s, air3d_truth, cfg, value_fn=air3d_truth, t_switch=0.0, horizon=1.0)
+    gap = _gap(s, air3d_truth, cfg, value_fn=air3d_truth, t_switch=0.5, horizon=1.0)  # a warm start of 0.5 s
     assert drawn == [(30, cfg.disturbance_samples)]
     assert gap.numel() == 30 and float(gap.max()) < 0.2
 

@@ -405,10 +405,9 @@ def solve_batch(
         switch = torch.ceil((t_switch - t0) / dt - 1e-6).clamp(min=0).long().clamp(max=steps)
         t_end = t0 + switch.to(x0.dtype) * dt
         if warm > 0 and bool((switch > 0).any()):
-            n_s = cfg.samples
 
-            def terminal(xe: torch.Tensor) -> torch.Tensor:
-                te = t_end.unsqueeze(1).expand(-1, n_s).reshape(-1)
+            def terminal(xe: torch.Tensor) -> torch.Tensor:  # xe: [B x N (x K), n], state-major
+                te = t_end.repeat_interleave(xe.shape[0] // t_end.shape[0])
                 return value_fn.value(te, clip_to_box(system, xe)).to(xe.dtype)
 
             h_warm = int(switch.max()) or 1
