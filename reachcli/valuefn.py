@@ -179,15 +179,28 @@ class NetworkValueFunction(ValueFunction):
             return tuple(torch.cat(parts) for parts in zip(*outs, strict=True))
         return torch.cat(outs)
 
+    def _bounded(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """A reach-avoid value lies in [-g(x), max(l(x), -g(x))] (the obstacle's term holds from t on; tau = t ends
+        the game at once), with or without a disturbance: the network's value clipped to that interval, which holds
+        the true value, so the clip never moves V away from it. Other modes: V as it is. The gradient (the policy)
+        stays the network's."""
+        if self.system.mode != "reach_avoid":
+            return v
+        low = -self.system.obstacle(x).to(v.dtype)
+        return torch.minimum(torch.maximum(v, low), torch.maximum(self.system.boundary(x).to(v.dtype), low))
+
     def value(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
-            return self._chunks(lambda a, b: self.model(a, b), t, x)
+            return self._chunks(lambda a, b: self._bounded(b, self.model(a, b)), t, x)
 
     def gradient(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         return self._chunks(self.model.input_gradient, t, x)
 
     def value_and_gradient(self, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self._chunks(lambda a, b: network_value_and_gradient(self.model, a, b), t, x)
+        def both(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            v, g = network_value_and_gradient(self.model, a, b)
+            return self._bounded(b, v), g
+        return self._chunks(both, t, x)
 
     def _control(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Eq. 6 of one chunk from the gradient alone."""

@@ -153,6 +153,38 @@ def dubins_ra_truth():
     return _solve(get_system(DUBINS_RA), [41, 41, 24], 1.6)[2]
 
 
+def test_a_reach_avoid_networks_value_is_clipped_to_the_values_bounds(dubins_ra_truth):
+    """V in [-g, max(l, -g)] holds for the true reach-avoid value (the grid truth, checked here); the network's value
+    is clipped to it, so it is never farther from the truth than the raw network's; an avoid network is untouched."""
+    from reachcli.config import ModelConfig
+    from reachcli.model import ValueNetwork
+    from reachcli.valuefn import NetworkValueFunction
+
+    s = get_system(DUBINS_RA)
+    torch.manual_seed(0)
+    net = ValueNetwork(s, ModelConfig(width=32, hidden_layers=2, output_scale=2.0))
+    vf = NetworkValueFunction(net)
+    x = s.sample_states(4000, torch.Generator().manual_seed(3), verify=True)
+    t = torch.rand(4000, generator=torch.Generator().manual_seed(4)) * 1.6
+    with torch.no_grad():
+        raw = net(t, x)
+    v, truth = vf.value(t, x), dubins_ra_truth.value(t, x)
+    low, high = -s.obstacle(x), torch.maximum(s.boundary(x), -s.obstacle(x))
+    # the bounds of the value, up to the grid's error (0.034 at the target's centre, where l's cone tip falls between
+    # nodes 0.08 apart)
+    assert bool((truth >= low - 0.05).all() and (truth <= high + 0.05).all())
+    assert bool((v >= low - 1e-6).all() and (v <= high + 1e-6).all())
+    moved = (v - raw).abs() > 1e-6
+    assert int(moved.sum()) > 200  # the untrained network leaves the interval often (344 of 4,000 here)
+    assert bool(((v - truth).abs() <= (raw - truth).abs() + 0.05).all())
+    assert float((v - truth).abs().mean()) < float((raw - truth).abs().mean())
+    torch.testing.assert_close(vf.value_and_gradient(t, x)[0], v)
+    avoid = ValueNetwork(get_system("air3d"), ModelConfig(width=32, hidden_layers=2))
+    xa = get_system("air3d").sample_states(100, torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        assert torch.equal(NetworkValueFunction(avoid).value(torch.zeros(100), xa), avoid(torch.zeros(100), xa))
+
+
 def _gap(system, vf, cfg, seed=2, **kw):
     """label - truth (reach: truth - label), for the labels at t >= 0 (where the truth is stored)."""
     r = mpc.generate(system, cfg, seed=seed, **kw)
