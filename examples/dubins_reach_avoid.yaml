@@ -22,9 +22,30 @@ profiles:
   paper:
     ground_truth:
       grid: [251, 251, 96]
-  cpu:
+  cpu:                      # a 2-core CPU, the whole chain (issue 33's target: 15 min); dubins3d's cpu profile
     ground_truth:
       grid: [126, 126, 48]
+    mpc:
+      num_states: 3000
+      batch_size: 1000
+    model:
+      width: 64
+    train:
+      pde_points: 3000
+      data_points: 1000
+      lr: 5.0e-5
+    pretrain:
+      steps: 1000
+    curriculum:
+      steps: 6000
+    finetune:             # the FP-weighted finetune on failures and the boundary: 51.7% -> 70.8% of the true set
+      steps: 3000         # (benchmarks/LOG.md, "dubins_reach_avoid")
+      lr: 3.0e-5
+      failure_fraction: 0.3
+      boundary_fraction: 0.5
+    verify:
+      dt: 0.02
+      integrator: rk4
   smoke:
     mpc: {num_states: 40, batch_size: 20, samples: 16, iterations: 3}
     ground_truth: {grid: [26, 26, 12], compile: false}

@@ -24,9 +24,33 @@ profiles:
   paper:
     ground_truth:
       grid: [241, 241, 96]  # dx = dy = 0.025 (a GPU's size)
-  cpu:                      # minutes on a 2-core CPU (compiled)
+  cpu:                      # a 2-core CPU, the whole chain (issue 33's target: 15 min)
     ground_truth:
       grid: [121, 121, 48]
+    mpc:
+      num_states: 2000
+      batch_size: 1000
+      iterations: 10
+      integrator: rk4
+      refine_opponent: sampled  # the learned d* costs a network gradient per sample and step: 14+ min a refinement
+    model:
+      width: 128
+    train:
+      pde_points: 5000
+      data_points: 1000
+      lr: 5.0e-5
+    pretrain:
+      steps: 1500
+    curriculum:
+      steps: 4000
+      refine_every: 0.5
+    finetune:
+      steps: 1000
+      lr: 1.0e-5
+      num_states: 1000
+    verify:
+      dt: 0.01
+      integrator: rk4
   smoke:                    # seconds: for tests
     mpc: {num_states: 40, batch_size: 20, samples: 16, iterations: 3}
     ground_truth: {grid: [25, 25, 12], compile: false}
