@@ -38,10 +38,10 @@ profiles:
       steps: 1000
     curriculum:
       steps: 6000
-    finetune:             # the FP-weighted finetune on failures and the boundary: 51.7% -> 70.8% of the true set
-      steps: 3000         # (benchmarks/LOG.md, "dubins_reach_avoid")
+    finetune:             # the FP-weighted finetune on failures and the boundary: 51.7% -> 74.3% of the true set
+      steps: 6000         # (benchmarks/LOG.md, "dubins_reach_avoid")
       lr: 3.0e-5
-      failure_fraction: 0.3
+      failure_fraction: 0.5
       boundary_fraction: 0.5
     verify:
       dt: 0.02
