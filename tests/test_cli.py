@@ -37,7 +37,7 @@ def test_help_lists_every_stage():
 
 
 @pytest.mark.slow
-def test_smoke_pipeline(tmp_path):
+def test_smoke_pipeline(tmp_path, smoke_case):
     mpc, boot, gt = tmp_path / "mpc.h5", tmp_path / "boot.h5", tmp_path / "gt.h5"
     r = reach("gen-mpc", *SMOKE, "--out", mpc)
     assert r.returncode == 0, r.stderr
@@ -68,10 +68,8 @@ def test_smoke_pipeline(tmp_path):
     r = reach("summary", tmp_path)
     assert r.returncode == 0 and "curriculum" in r.stdout and "total" in r.stdout
     assert "verified set" in r.stdout and "conformal curve" in r.stdout  # the summary shows both
-    # same config and seed: the same labels
-    again = tmp_path / "again.h5"
-    assert reach("gen-mpc", *SMOKE, "--out", again).returncode == 0
-    np.testing.assert_array_equal(read_labels(again).v, read_labels(mpc).v)
+    # same config and seed: the same labels (the shared pipeline's, made in another process: pytest's)
+    np.testing.assert_array_equal(read_labels(smoke_case("drone2d") / "mpc.h5").v, read_labels(mpc).v)
 
 
 def test_report_says_when_the_rounds_did_not_converge():
@@ -107,9 +105,8 @@ def test_the_report_shows_the_conformal_curve_beside_the_scenario_delta():
 
 
 @pytest.mark.slow
-def test_shards_merge_to_the_unsharded_run(tmp_path):
-    full = tmp_path / "full.h5"
-    assert reach("gen-mpc", *SMOKE, "--out", full).returncode == 0
+def test_shards_merge_to_the_unsharded_run(tmp_path, smoke_case):
+    full = smoke_case("drone2d") / "mpc.h5"  # the unsharded run: the shared pipeline's gen-mpc
     s0, s1 = tmp_path / "s0.h5", tmp_path / "s1.h5"
     assert reach("gen-mpc", *SMOKE, "--shard", "0/2", "--out", s0).returncode == 0
     # a cluster array job: the shard comes from SLURM's variables
@@ -133,10 +130,8 @@ def one_line_error(r, *fragments):
 
 
 @pytest.fixture(scope="module")
-def drone_labels(tmp_path_factory):
-    path = tmp_path_factory.mktemp("lab") / "mpc.h5"
-    assert reach("gen-mpc", *SMOKE, "--out", path).returncode == 0
-    return path
+def drone_labels(smoke_case):
+    return smoke_case("drone2d") / "mpc.h5"
 
 
 @pytest.mark.parametrize("args, fragments", [

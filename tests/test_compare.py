@@ -27,17 +27,11 @@ def test_every_baseline_gets_the_proposed_methods_training_steps():
 
 
 @pytest.mark.slow
-def test_compare_end_to_end_on_the_smoke_profile(tmp_path):
-    extra = ["compare.distill_states=200", "compare.rollout_samples=500"]
+def test_compare_end_to_end_on_the_smoke_profile(tmp_path, smoke_case):
+    extra = ["compare.distill_states=200", "compare.rollout_samples=500"]  # sections no stage of the case reads
     cfg = load_config(PIPELINE, "smoke", extra)
-    b = tmp_path
-    stages.gen_mpc(cfg, b / "mpc.h5")
-    stages.bootstrap(cfg, b / "mpc.h5", b / "boot.h5")
-    stages.pretrain(cfg, b / "boot.h5", b / "pretrain.pt")
-    stages.curriculum(cfg, b / "boot.h5", b / "pretrain.pt", b / "curriculum.pt")
-    stages.finetune(cfg, b / "curriculum.pt", b / "finetune.pt")
-    stages.ground_truth(cfg, b / "groundtruth.h5")
-    mine = stages.verify(cfg, b / "finetune.pt", b / "verify.json", None, b / "groundtruth.h5", log=lambda m: None)
+    b = smoke_case("drone2d").copy(tmp_path)  # the case's pipeline (the proposed method), to compare against
+    mine = stages.read_report(b / "verify.json")
     table = compare.compare(lambda more: load_config(PIPELINE, "smoke", [*extra, *more]), b, log=lambda m: None)
     rows = {r["method"]: r for r in table["rows"]}
     assert list(rows) == list(compare.METHODS)

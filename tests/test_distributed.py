@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -62,12 +63,12 @@ def _max_diff(a, b):
 
 
 @pytest.fixture(scope="module")
-def pretrained(tmp_path_factory):
+def pretrained(tmp_path_factory, smoke_case):
+    """A folder of the tests' own with the shared drone2d smoke pipeline's labels and pretrain checkpoint."""
     d = tmp_path_factory.mktemp("ddp")
-    cfg = load_config(PIPELINE, "smoke", [])
-    stages.gen_mpc(cfg, d / "mpc.h5")
-    stages.bootstrap(cfg, d / "mpc.h5", d / "boot.h5")
-    stages.pretrain(cfg, d / "boot.h5", d / "pre.pt")
+    drone = smoke_case("drone2d")
+    shutil.copy2(drone / "boot.h5", d / "boot.h5")
+    shutil.copy2(drone / "pretrain.pt", d / "pre.pt")
     return d
 
 

@@ -51,13 +51,12 @@ def error_line(r) -> str:
 
 
 @pytest.fixture(scope="module")
-def chain(tmp_path_factory):
-    """A smoke label set and pretrain checkpoint of drone2d, and a checkpoint of another system."""
+def chain(tmp_path_factory, smoke_case):
+    """A smoke label set and pretrain checkpoint of drone2d (the shared pipeline's), and a checkpoint of another
+    system."""
     d = tmp_path_factory.mktemp("chain")
-    cfg = load_config(PIPELINE, "smoke")
-    mpc = stages.gen_mpc(cfg, d / "mpc.h5")
-    boot = stages.bootstrap(cfg, mpc, d / "boot.h5")
-    pre = stages.pretrain(cfg, boot, d / "pretrain.pt")
+    drone = smoke_case("drone2d")
+    mpc, boot, pre = drone / "mpc.h5", drone / "boot.h5", drone / "pretrain.pt"
     small = ["mpc.num_states=20", "mpc.batch_size=20", "mpc.samples=8", "mpc.iterations=2", "pretrain.steps=2",
              "train.pde_points=64", "train.data_points=32", "model.width=16", "model.hidden_layers=1"]
     toy = load_config(None, None, small, system="toy_systems:DoubleIntegrator")

@@ -200,18 +200,20 @@ def test_make_targets_are_walks_of_the_graph():
 
 
 @pytest.mark.slow
-def test_reach_run_remakes_only_verify_and_plot_after_a_verify_edit(tmp_path):
-    """The real stages on a copy of the smoke config: an edit to its verify section remakes verify.json and the
-    plots, and no label set or checkpoint; a file target makes just what it needs."""
+def test_reach_run_remakes_only_verify_and_plot_after_a_verify_edit(tmp_path, smoke_case):
+    """The real stages on a copy of the smoke config: a file target makes just what it needs; the whole pipeline
+    as ``reach run`` made it (the shared smoke pipeline's folder, copied) is up to date for the copy; an edit to
+    its verify section remakes verify.json and the plots, and no label set or checkpoint."""
     cfg = tmp_path / "stamptest.yaml"
     text = PIPELINE.read_text()
     cfg.write_text(text)
-    folder = tmp_path / "artifacts" / "stamptest" / "smoke"
     run = [sys.executable, "-m", "reachcli.cli", "run", "--config", str(cfg), "--profile", "smoke"]
     env = {**os.environ, "REACH_NO_PROGRESS": "1", "PYTHONPATH": str(ROOT)}
-    r = subprocess.run([*run, "bootstrap"], check=True, capture_output=True, text=True, env=env, cwd=tmp_path)
-    assert sorted(p.name for p in folder.iterdir() if not p.name.startswith(".")) == ["boot.h5", "mpc.h5"], r.stderr
-    subprocess.run(run, check=True, capture_output=True, env=env, cwd=tmp_path)
+    (tmp_path / "fresh").mkdir()
+    r = subprocess.run([*run, "bootstrap"], check=True, capture_output=True, text=True, env=env, cwd=tmp_path / "fresh")
+    made = tmp_path / "fresh" / "artifacts" / "stamptest" / "smoke"
+    assert sorted(p.name for p in made.iterdir() if not p.name.startswith(".")) == ["boot.h5", "mpc.h5"], r.stderr
+    folder = smoke_case("drone2d").copy(tmp_path / "artifacts" / "stamptest" / "smoke")  # what `reach run` makes
     files = ["mpc.h5", "boot.h5", "pretrain.pt", "curriculum.pt", "finetune.pt", "groundtruth.h5", "verify.json",
              "plots/training.png"]
     first = {f: (folder / f).stat().st_mtime_ns for f in files}

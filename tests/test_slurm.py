@@ -3,6 +3,7 @@ local run of it that equals the Makefile's chain bit for bit."""
 
 import json
 import os
+import shutil
 import stat
 import subprocess
 import sys
@@ -255,7 +256,7 @@ def assert_same_h5(a: Path, b: Path) -> None:
 
 
 @pytest.mark.slow
-def test_the_dag_run_locally_equals_the_makefiles_chain(tmp_path):
+def test_the_dag_run_locally_equals_the_makefiles_chain(tmp_path, smoke_case):
     """gen-mpc in 2 shards + merge, the curriculum in 2 segments with a refine job, as subprocesses in
     dependency order, against the unsharded stages with the in-process curriculum: the same labels,
     weights and verified set. (Ground truth and plot are left out: they add time and no wiring to check.)"""
@@ -267,9 +268,10 @@ def test_the_dag_run_locally_equals_the_makefiles_chain(tmp_path):
     slurm.run_local(jobs, [sys.executable, "-m", "reachcli.cli"], env=env)
     dag, make = tmp_path / "dag", tmp_path / "make"
     torch.set_num_threads(1)
-    stages.gen_mpc(cfg, make / "mpc.h5")
-    stages.bootstrap(cfg, make / "mpc.h5", make / "boot.h5")
-    stages.pretrain(cfg, make / "boot.h5", make / "pretrain.pt")
+    # the unsharded gen-mpc, bootstrap and pretrain: the shared smoke pipeline's (the set is of the curriculum only)
+    make.mkdir()
+    for name in ("mpc.h5", "boot.h5", "pretrain.pt"):
+        shutil.copy2(smoke_case("drone2d") / name, make / name)
     stages.curriculum(cfg, make / "boot.h5", make / "pretrain.pt", make / "curriculum.pt")
     stages.finetune(cfg, make / "curriculum.pt", make / "finetune.pt")
     stages.verify(cfg, make / "finetune.pt", make / "verify.json", log=lambda m: None)

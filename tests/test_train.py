@@ -27,11 +27,8 @@ def smoke(*sets):
 
 
 @pytest.fixture(scope="module")
-def labels(tmp_path_factory):
-    d = tmp_path_factory.mktemp("labels")
-    cfg = smoke()
-    stages.gen_mpc(cfg, d / "mpc.h5")
-    return stages.bootstrap(cfg, d / "mpc.h5", d / "boot.h5")
+def labels(smoke_case):
+    return smoke_case("drone2d") / "boot.h5"  # the shared smoke pipeline's
 
 
 def weights(path):

@@ -150,18 +150,15 @@ def test_ground_truth_against_itself(truth):
     assert shifted["mse"] == pytest.approx(0.09, rel=1e-4) and shifted["fp_rate"] > 0.05
 
 
-def test_verify_stage_and_plots(tmp_path):
+def test_verify_stage_and_plots(tmp_path, smoke_case):
     from reachcli import stages
     from reachcli.config import load_config
     from reachcli.load import load_value_function
     from reachcli.plots import plot_slice, plot_training
 
     cfg = load_config(__import__("conftest").PIPELINE, "smoke")
-    stages.gen_mpc(cfg, tmp_path / "mpc.h5")
-    stages.bootstrap(cfg, tmp_path / "mpc.h5", tmp_path / "boot.h5")
-    stages.pretrain(cfg, tmp_path / "boot.h5", tmp_path / "pretrain.pt")
-    stages.ground_truth(cfg, tmp_path / "gt.h5")
-    report = stages.verify(cfg, tmp_path / "pretrain.pt", tmp_path / "verify.json", None, tmp_path / "gt.h5",
+    drone = smoke_case("drone2d")  # the shared smoke pipeline's pretrain checkpoint and grid truth, verified here
+    report = stages.verify(cfg, drone / "pretrain.pt", tmp_path / "verify.json", None, drone / "groundtruth.h5",
                            log=lambda m: None)
     on_disk = json.loads((tmp_path / "verify.json").read_text())
     for key in ("verified_set", "delta", "learned_volume", "recovered_volume", "epsilon", "beta", "method", "rounds",
@@ -169,10 +166,10 @@ def test_verify_stage_and_plots(tmp_path):
         assert key in on_disk
     assert on_disk["epsilon"] == 0.05 and report["method"] == "scenario"
     assert "K=12" in on_disk["slices"] and "mse" in on_disk["ground_truth"]
-    vf = load_value_function(tmp_path / "pretrain.pt")
+    vf = load_value_function(drone / "pretrain.pt")
     p = plot_slice(vf.system, vf, tmp_path / "plots" / "s.png", "z", "vz", {"K": 12.0}, 0.1,
-                   load_value_function(tmp_path / "gt.h5"))
-    t = plot_training([tmp_path / "pretrain.metrics.jsonl"], tmp_path / "plots" / "t.png")
+                   load_value_function(drone / "groundtruth.h5"))
+    t = plot_training([drone / "pretrain.metrics.jsonl"], tmp_path / "plots" / "t.png")
     for f in (p, t):
         assert f.stat().st_size > 10_000 and f.read_bytes()[:4] == b"\x89PNG"
 
@@ -309,16 +306,15 @@ def test_a_step_that_does_not_divide_the_horizon_is_refused(key):
     build_system(load_config(__import__("conftest").PIPELINE, "smoke", [f"{key}=0.004"]))  # 300 steps: fine
 
 
-def test_plot_rollouts_use_the_verify_step_and_integrator(tmp_path, monkeypatch):
+def test_plot_rollouts_use_the_verify_step_and_integrator(tmp_path, monkeypatch, smoke_case):
     """The plotted closed loop is verify's: verify.dt and verify.integrator (it was a fixed dt 0.01 and RK4)."""
     from reachcli import plots, stages
     from reachcli.config import load_config
 
     cfg = load_config(__import__("conftest").PIPELINE, "smoke", ["verify.dt=0.024", "verify.integrator=euler",
                                                                   "pretrain.steps=2"])
-    stages.gen_mpc(cfg, tmp_path / "mpc.h5")
-    stages.bootstrap(cfg, tmp_path / "mpc.h5", tmp_path / "boot.h5")
-    stages.pretrain(cfg, tmp_path / "boot.h5", tmp_path / "pretrain.pt")
+    # the labels of the shared smoke pipeline: gen-mpc and bootstrap read none of the sections set here
+    stages.pretrain(cfg, smoke_case("drone2d") / "boot.h5", tmp_path / "pretrain.pt")
     seen = []
     real = plots.policy_rollout
 
