@@ -23,7 +23,7 @@ from reachcli.certificate import Certificate, certificate
 from reachcli.config import Config, MPCConfig
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.load import load_value_function
-from reachcli.rollout import clip_to_box, sample_disturbances, step
+from reachcli.rollout import clip_to_box, learned_disturbance, sample_disturbances, step
 from reachcli.safety_filter import MPCFilter, SafetyFilter
 from reachcli.stages.common import build_system, resolve_device
 from reachcli.stages.evaluate import read_report, same_system
@@ -89,10 +89,8 @@ def episode_opponent(kind: str, system: System, vf, batch: int, steps: int, dt: 
     if not system.disturbance_dim or kind == "none":
         return None
     if kind == "learned":
-        def learned(k: int, x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-            t = torch.zeros(x.shape[0], dtype=x.dtype, device=x.device)
-            return vf.disturbance(t, clip_to_box(system, x)).to(x.dtype)
-        return learned
+        d_star = learned_disturbance(system, vf, 0.0, 0.0)  # the value's clock stays at t = 0, as the filters'
+        return lambda k, x, rows: d_star(k, x)
     if kind != "sampled":
         raise ValueError(f"unknown opponent {kind!r} (expected learned, sampled or none)")
     if generator is None:
