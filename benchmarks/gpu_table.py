@@ -59,8 +59,8 @@ def child(case: str, part: str, device: str, quick: bool) -> dict:
         sync(device)
         rate, unit = n / (time.perf_counter() - t0), "states/s"
     elif part == "train":  # curriculum steps half-way through the window, labels = l(x) at random times
-        from reachcli.artifacts import LabelSet
         from reachcli.checkpoint import TrainState
+        from reachcli.labels import LabelSet
 
         model = build_model(s, cfg.model, dev)
         opt = train.make_optimizer(model, cfg.train.lr)

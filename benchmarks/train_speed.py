@@ -48,9 +48,9 @@ def child(case: str, steps: int, threads: int, device: str, system: str, tree: P
     import torch
 
     from reachcli import losses, train
-    from reachcli.artifacts import LabelSet
     from reachcli.checkpoint import TrainState
     from reachcli.config import load_config
+    from reachcli.labels import LabelSet
     from reachcli.model import build_model
     from reachcli.stages import build_system
 

@@ -16,7 +16,6 @@ import json
 import math
 import subprocess
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import h5py
@@ -25,6 +24,7 @@ import numpy as np
 from reachcli import __version__
 from reachcli.errors import ReachError
 from reachcli.files import atomic_buffer, write_bytes
+from reachcli.labels import LabelSet, concat_padded
 
 JSON_ATTRS = ("state_names", "control_names", "mpc", "config", "parents")
 
@@ -104,6 +104,13 @@ def system_attrs(system) -> dict:
     }
 
 
+def stamped(labels: LabelSet, config, system, stage: str, parents: list[str | Path]) -> LabelSet:
+    """``labels`` (as the method made them) with what every artifact carries ahead of their own attributes: the
+    provenance and the system's attributes."""
+    labels.attrs = {**provenance(config, stage, parents), **system_attrs(system), **labels.attrs}
+    return labels
+
+
 def _encode_attrs(attrs: dict) -> dict:
     out = {}
     for k, v in attrs.items():
@@ -154,29 +161,6 @@ def read_attrs(path: str | Path) -> dict:
 
 
 # ---- label sets -------------------------------------------------------------------------------
-@dataclass
-class LabelSet:
-    """Value labels ``(t, x, v)`` and, optionally, the optimal trajectories they came from."""
-
-    t: np.ndarray
-    x: np.ndarray
-    v: np.ndarray
-    attrs: dict = field(default_factory=dict)
-    traj_x: np.ndarray | None = None
-    traj_u: np.ndarray | None = None
-    traj_t0: np.ndarray | None = None
-    traj_vterm: np.ndarray | None = None
-
-    TRAJ = ("traj_x", "traj_u", "traj_t0", "traj_vterm")
-
-    def __len__(self) -> int:
-        return int(self.t.shape[0])
-
-    @property
-    def has_trajectories(self) -> bool:
-        return self.traj_x is not None
-
-
 def write_labels(path: str | Path, labels: LabelSet) -> Path:
     """Write a label set atomically (uncompressed: h5py reads it back at GB/s)."""
     n = labels.x.shape[1] if labels.x.ndim == 2 else len(labels.attrs.get("state_names", []))
@@ -232,14 +216,6 @@ def check_system(path, attrs: dict, system) -> None:
     horizon = attrs.get("horizon")
     if horizon is None or abs(float(horizon) - float(system.horizon)) > 1e-9:
         raise ReachError(f"{path}: horizon {horizon} differs from the system's T = {system.horizon}")
-
-
-def concat_padded(arrays: list[np.ndarray]) -> np.ndarray:
-    """Concatenate along axis 0; trajectories ``[M, H, k]`` are NaN-padded to the longest horizon first."""
-    if arrays and arrays[0].ndim == 3:
-        h = max(a.shape[1] for a in arrays)
-        arrays = [np.pad(a, ((0, 0), (0, h - a.shape[1]), (0, 0)), constant_values=np.nan) for a in arrays]
-    return np.concatenate(arrays)
 
 
 def merge_labels(paths: list[str | Path]) -> LabelSet:

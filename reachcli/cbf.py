@@ -16,9 +16,9 @@ import torch
 from torch import nn
 
 from reachcli.config import ModelConfig
-from reachcli.context import RunContext
+from reachcli.context import ONE, RunContext
 from reachcli.model import input_layout, sine_mlp, state_features
-from reachcli.train import ONE, Step, TrainState, loop
+from reachcli.train import Step, TrainState, loop
 from reachcli.valuefn import ValueFunction, autograd_value_and_gradient
 from systems.base import ControlAffineSystem, System
 

@@ -1,11 +1,12 @@
-"""What a training loop gets of the machinery around it, in one small object the stage layer builds.
+"""What the method gets of the machinery around it, in one small object the stage layer builds.
 
-The numerical modules (:mod:`reachcli.train`, :mod:`reachcli.cbf`) take tensors, config values and a
-:class:`RunContext`: how to log and show progress, when to checkpoint and how to save, whether a signal asks to
-stop, and the data-parallel rank, world and all-reduce. They import none of :mod:`reachcli.signals`,
-:mod:`reachcli.progress`, :mod:`reachcli.distributed` or :mod:`reachcli.files`; the stage layer binds those
-(:func:`reachcli.stages.common.run_context`). The default context is one quiet process that never stops early
-and saves nothing: what a test or a benchmark of the numbers needs.
+The numerical modules (:mod:`reachcli.train`, :mod:`reachcli.cbf`, :mod:`reachcli.verify`, the label makers of
+:mod:`reachcli.labels`) take tensors, config values and a :class:`RunContext`: how to log and show progress, when
+to checkpoint and how to save, whether a signal asks to stop, and the data-parallel rank, world, all-reduce and
+gather. They import none of :mod:`reachcli.signals`, :mod:`reachcli.progress`, :mod:`reachcli.distributed` or
+:mod:`reachcli.files`; the stage layer binds those (:func:`reachcli.stages.common.run_context`). The default
+context (:data:`ONE`) is one quiet process that never stops early and saves nothing: what a test or a benchmark of
+the numbers needs.
 """
 
 from __future__ import annotations
@@ -29,6 +30,10 @@ def _no_bar(description: str, total: float):
 
 def _same(tensors: Sequence) -> list:
     return list(tensors)
+
+
+def _alone(obj) -> list:
+    return [obj]
 
 
 class Stop(BaseException):
@@ -57,7 +62,7 @@ class RunContext:
     signal for that all-reduce (0: none). ``save(model, opt, sched, state, gen)`` writes the run's checkpoint, every
     ``checkpoint_every`` steps (0: never on a cadence), at the end and before a stop. ``guard()`` is held around
     the steps (a signal is then held until ``stop`` asks); ``interrupt(signum, kept)`` is the exception a stop
-    raises.
+    raises. ``gather(obj)`` is every rank's ``obj`` in rank order, on every rank.
     """
 
     bar: Callable[[str, float], contextlib.AbstractContextManager] = _no_bar
@@ -72,11 +77,20 @@ class RunContext:
     world: int = 1
     all_reduce: Callable[[Sequence], list] = field(default=_same)
     broadcast: Callable = lambda module: None  # rank 0's weights on every rank
+    gather: Callable[[object], list] = field(default=_alone)
 
     def share(self, n: int, pieces: int = 1) -> list[slice]:
         """This rank's ``pieces`` slices of a global batch of ``n`` (:func:`slices`)."""
         return slices(n, pieces, self.rank, self.world)
 
+    def mine(self, count: int) -> range:
+        """This rank's contiguous share of ``count`` batches or chunks (all of them in one process)."""
+        sl = self.share(count)[0]
+        return range(sl.start, sl.stop)
+
     def due(self, step: int) -> bool:
         """Whether the cadence asks for a checkpoint after ``step`` steps."""
         return self.checkpoint_every > 0 and step % self.checkpoint_every == 0
+
+
+ONE = RunContext()  # one quiet process: what the method runs under where no stage built a context

@@ -75,12 +75,6 @@ def share(n: int, pieces: int = 1) -> list[slice]:
     return slices(n, pieces, rank(), world())
 
 
-def mine(count: int) -> range:
-    """This rank's contiguous share of ``count`` batches or chunks (all of them in one process)."""
-    sl = share(count)[0]
-    return range(sl.start, sl.stop)
-
-
 def on_main(work) -> None:
     """``work()`` on rank 0 only (a write); every rank goes on once it is done."""
     if is_main():

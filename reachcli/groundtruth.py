@@ -16,6 +16,7 @@ along the system's angles, whose axes are periodic: [-pi, pi) without the duplic
 from __future__ import annotations
 
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -292,9 +293,7 @@ def compiled(fn: Callable) -> Callable:
                 return cfn(*args)
             except Exception as e:  # noqa: BLE001
                 state["ok"] = False
-                from reachcli.progress import console
-
-                console.print(f"[yellow]torch.compile failed ({type(e).__name__}); running eager[/]")
+                print(f"torch.compile failed ({type(e).__name__}); running eager", file=sys.stderr, flush=True)
         return fn(*args)
 
     run.compiled = lambda: state["ok"]  # whether the steps so far ran compiled (the solver's stats say so)

@@ -24,13 +24,13 @@ import torch
 
 from reachcli import losses
 from reachcli.config import Config
-from reachcli.context import RunContext
+from reachcli.context import ONE, RunContext
 from reachcli.errors import ReachError
 from reachcli.model import ValueNetwork, micro_batches
 from systems.base import System
 
 if TYPE_CHECKING:
-    from reachcli.artifacts import LabelSet
+    from reachcli.labels import LabelSet
 
 
 @dataclass
@@ -156,9 +156,6 @@ def _pieces(arrays: tuple[torch.Tensor, ...], k: int, ctx: RunContext) -> list[t
     n = int(arrays[0].shape[0])
     return [(float(sl.stop - sl.start) / n, tuple(a[sl] for a in arrays))
             for sl in ctx.share(n, k) if sl.stop > sl.start]
-
-
-ONE = RunContext()  # one quiet process: what a step needs where no stage built a context
 
 
 def train_step(model: ValueNetwork, opt: torch.optim.Optimizer, config: Config, state: TrainState,

@@ -25,8 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from reachcli import distributed, slices
+from reachcli import slices
 from reachcli.config import VerifyConfig, scenario_count
+from reachcli.context import ONE, RunContext
 from reachcli.rng import batch_generator, stream_seed
 from reachcli.rollout import learned_disturbance, rollout_costs, sample_disturbances, sequence_disturbance, steps_to_end
 from systems.base import System
@@ -119,11 +120,11 @@ def as_streams(g, device) -> Streams:
     return g if isinstance(g, Streams) else Streams(g.initial_seed(), device)
 
 
-def _gathered(pieces: list[torch.Tensor], device) -> list[torch.Tensor]:
+def _gathered(pieces: list[torch.Tensor], device, ctx: RunContext) -> list[torch.Tensor]:
     """Every rank's pieces, in rank (so chunk) order, on every rank."""
-    if not distributed.active():
+    if ctx.world == 1:
         return pieces
-    parts = distributed.gather_objects([p.cpu() for p in pieces])
+    parts = ctx.gather([p.cpu() for p in pieces])
     return [p.to(device) for part in parts for p in part]
 
 
@@ -155,28 +156,29 @@ def _game_violations(system: System, vf, x: torch.Tensor, cfg: VerifyConfig, chu
     return bad
 
 
-def violations(system: System, vf, x: torch.Tensor, cfg: VerifyConfig, seed: int = 0) -> torch.Tensor:
+def violations(system: System, vf, x: torch.Tensor, cfg: VerifyConfig, seed: int = 0,
+               ctx: RunContext = ONE) -> torch.Tensor:
     """Which states' safe-policy rollouts over [0, T] fail (non-finite rollouts included); a game's, against any
-    of its :func:`opponents`. Under torchrun each rank rolls out whole chunks of ``verify.chunk`` states (the
-    batches one process makes) and they are gathered."""
+    of its :func:`opponents`. Over the ranks of ``ctx`` each rank rolls out whole chunks of ``verify.chunk`` states
+    (the batches one process makes) and they are gathered."""
     def chunk(i: int) -> torch.Tensor:
         xc = x[i * cfg.chunk:(i + 1) * cfg.chunk]
         if system.disturbance_dim:
             return _game_violations(system, vf, xc, cfg, i, seed)
         return system.is_violation(rollout_costs(system, vf, xc, cfg.dt, cfg.chunk, cfg.integrator))
 
-    out = _gathered([chunk(i) for i in distributed.mine(-(-x.shape[0] // cfg.chunk))], x.device)
+    out = _gathered([chunk(i) for i in ctx.mine(-(-x.shape[0] // cfg.chunk))], x.device, ctx)
     return torch.cat(out) if out else torch.zeros(0, dtype=torch.bool, device=x.device)
 
 
 def sample_in_set(system: System, vf, level: float, n: int, cfg: VerifyConfig, g, device, key: int = 0,
-                  accepted: list | None = None):
+                  accepted: list | None = None, ctx: RunContext = ONE):
     """``(states, drawn)``: n states uniform in {V in_set level} by rejection, candidate batch i from its own
-    stream (None when max_candidates draws do not yield n). Under torchrun the ranks draw batches side by side
+    stream (None when max_candidates draws do not yield n). Over the ranks of ``ctx`` they draw batches side by side
     and the first n accepted in batch order are kept: the states one process keeps. ``accepted`` (a list) gets
     how many of the ``drawn`` states were inside, before the cut to n: the set's share of the box is that / drawn."""
     streams = as_streams(g, device)
-    k, r = distributed.world(), distributed.rank()
+    k, r = ctx.world, ctx.rank
     max_b = -(-cfg.max_candidates // cfg.candidate_batch)
     got: list[torch.Tensor] = []
     count, b = 0, 0
@@ -186,7 +188,7 @@ def sample_in_set(system: System, vf, level: float, n: int, cfg: VerifyConfig, g
         if b + r < wave_end:
             x = system.sample_states(cfg.candidate_batch, streams.chunk(key, b + r), device=device, verify=True)
             mine.append(x[system.in_set(vf.value(torch.zeros(x.shape[0], device=device), x), level)])
-        for keep in _gathered(mine, device):
+        for keep in _gathered(mine, device, ctx):
             b += 1
             got.append(keep)
             count += keep.shape[0]
@@ -263,7 +265,8 @@ def choose(curve: list[dict], epsilon: float) -> Verified:
 
 
 # ---- the two schemes -------------------------------------------------------------------------------
-def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, log=print) -> dict:
+def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, log=print,
+             ctx: RunContext = ONE) -> dict:
     """The iterative zero-violation scenario scheme, a re-check of the final delta, and the conformal curve of
     round 1's samples.
 
@@ -283,7 +286,7 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
     for r in range(cfg.rounds):
         t0 = time.perf_counter()
         inside: list[int] = []
-        x, drawn = sample_in_set(system, vf, level, n, cfg, g, device, key=100 + r, accepted=inside)
+        x, drawn = sample_in_set(system, vf, level, n, cfg, g, device, key=100 + r, accepted=inside, ctx=ctx)
         whole = _unbounded(system, level)
         where = "the whole box" if whole else f"delta {level:.4g}"
         if x is None:
@@ -294,7 +297,7 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
             log(f"round {r + 1}: fewer than {n:,} states {side} {where} in {drawn:,} draws: the verified set is empty")
             break
         v = vf.value(torch.zeros(n, device=device), x)
-        bad = violations(system, vf, x, cfg, stream_seed(as_streams(g, device).seed, 100 + r))
+        bad = violations(system, vf, x, cfg, stream_seed(as_streams(g, device).seed, 100 + r), ctx)
         nv = int(bad.sum())
         sec = time.perf_counter() - t0
         if r == 0:
@@ -318,11 +321,11 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
     recheck = None
     if cfg.recheck and not empty:
         t0 = time.perf_counter()
-        x, drawn = sample_in_set(system, vf, level, n, cfg, g, device, key=99)
+        x, drawn = sample_in_set(system, vf, level, n, cfg, g, device, key=99, ctx=ctx)
         if x is None:
             recheck = {"samples": 0, "drawn": drawn, "violations": None}
         else:
-            nv = int(violations(system, vf, x, cfg, stream_seed(as_streams(g, device).seed, 99)).sum())
+            nv = int(violations(system, vf, x, cfg, stream_seed(as_streams(g, device).seed, 99), ctx).sum())
             recheck = {"samples": n, "drawn": drawn, "violations": nv, "seconds": time.perf_counter() - t0,
                        "epsilon_bound": epsilon_bound(nv, n, cfg.beta)}
             log(f"re-check: {nv} violations among {n:,} fresh rollouts of the verified set")
@@ -340,14 +343,15 @@ def scenario(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, 
             "round 1: uniform over the learned set (volumes scaled by its share of the draws)", "start": cfg.start}
 
 
-def conformal(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, log=print) -> dict:
+def conformal(system: System, vf, cfg: VerifyConfig, g: torch.Generator, device, log=print,
+              ctx: RunContext = ONE) -> dict:
     """eps(delta) from one batch of uniform rollouts; the largest candidate set whose eps <= cfg.epsilon."""
     n = cfg.conformal_samples
     t0 = time.perf_counter()
     grid = candidate_levels(system, vf, cfg.conformal_levels, cfg, g, device)  # before the judged samples
     x = uniform_states(system, n, as_streams(g, device), 98, cfg.candidate_batch, range(-(-n // cfg.candidate_batch)))
     v = vf.value(torch.zeros(n, device=device), x)
-    bad = violations(system, vf, x, cfg, stream_seed(as_streams(g, device).seed, 98))
+    bad = violations(system, vf, x, cfg, stream_seed(as_streams(g, device).seed, 98), ctx)
     sec = time.perf_counter() - t0
     curve = conformal_curve(system, v, bad, grid, cfg.beta)
     verified = choose(curve, cfg.epsilon)
@@ -370,13 +374,14 @@ def uniform_states(system: System, n: int, streams: Streams, key: int, chunk: in
     return slices.apply(system, x, fixed) if fixed else x
 
 
-def _chunk_sums(system: System, n: int, streams: Streams, key: int, chunk: int, fixed, fn) -> torch.Tensor:
+def _chunk_sums(system: System, n: int, streams: Streams, key: int, chunk: int, fixed, fn,
+                ctx: RunContext) -> torch.Tensor:
     """``fn(x)`` (a vector of sums) of every chunk of n uniform states, added up in chunk order: each rank
     evaluates its chunks, and the same float64 sums come out whatever the number of ranks."""
     nc = -(-n // chunk)
     mine = [fn(uniform_states(system, n, streams, key, chunk, range(i, i + 1), fixed)).double()
-            for i in distributed.mine(nc)]
-    parts = _gathered(mine, streams.device)
+            for i in ctx.mine(nc)]
+    parts = _gathered(mine, streams.device, ctx)
     total = torch.zeros_like(parts[0])
     for part in parts:
         total = total + part
@@ -384,19 +389,19 @@ def _chunk_sums(system: System, n: int, streams: Streams, key: int, chunk: int, 
 
 
 def volumes(system: System, vf, verified: Verified, n: int, g, device, fixed: dict | None = None,
-            key: int = 200, chunk: int = 100_000) -> dict:
+            key: int = 200, chunk: int = 100_000, ctx: RunContext = ONE) -> dict:
     """Learned (V in_set 0) and recovered (in the verified set) volumes: fractions of n uniform states of the
-    box of interest (on a slice with ``fixed``), evaluated chunk by chunk (shared over the ranks of torchrun)."""
+    box of interest (on a slice with ``fixed``), evaluated chunk by chunk (shared over the ranks of ``ctx``)."""
     def counts(x: torch.Tensor) -> torch.Tensor:
         v = vf.value(torch.zeros(x.shape[0], device=x.device), x)
         return torch.stack([system.in_set(v, 0.0).sum(), verified.contains(system, v).sum()])
 
-    learned, recovered = _chunk_sums(system, n, as_streams(g, device), key, chunk, fixed, counts).tolist()
+    learned, recovered = _chunk_sums(system, n, as_streams(g, device), key, chunk, fixed, counts, ctx).tolist()
     return {"learned_volume": learned / n, "recovered_volume": recovered / n, "volume_samples": n}
 
 
 def compare(system: System, vf, truth, verified: Verified, n: int, g, device, fixed: dict | None = None,
-            key: int = 300, chunk: int = 100_000) -> dict:
+            key: int = 300, chunk: int = 100_000, ctx: RunContext = ONE) -> dict:
     """MSE of V(x, 0) against a ground truth, FP and FN rates of the verified set, the true volume."""
     def sums(x: torch.Tensor) -> torch.Tensor:
         z = torch.zeros(x.shape[0], device=x.device)
@@ -407,7 +412,7 @@ def compare(system: System, vf, truth, verified: Verified, n: int, g, device, fi
                             (~ver & true_good).sum(), (ver & true_good).sum(), system.in_set(v, 0.0).sum()])
 
     sq, n_ver, n_true, fp, fn, hit, learned = _chunk_sums(system, n, as_streams(g, device), key, chunk, fixed,
-                                                          sums).tolist()
+                                                          sums, ctx).tolist()
     good = system.good_set
     return {
         "samples": n,

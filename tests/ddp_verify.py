@@ -10,6 +10,7 @@ from reachcli import distributed
 from reachcli import groundtruth as gt
 from reachcli import verify as ver
 from reachcli.config import GroundTruthConfig, VerifyConfig
+from reachcli.stages.common import run_context
 from reachcli.valuefn import GridValueFunction
 from systems import Drone2D
 
@@ -31,13 +32,13 @@ def main(out: str) -> None:
     truth, vf = GridValueFunction(s, axes, times, values), Shifted(s, axes, times, values)
     cfg = VerifyConfig(epsilon=0.05, beta=1e-3, dt=0.02, rounds=5, volume_samples=10000, candidate_batch=700,
                        max_candidates=400000, conformal_samples=1000, conformal_levels=30, chunk=300)
-    streams = ver.Streams(7, "cpu")
-    res = ver.scenario(s, vf, cfg, streams, "cpu", log=lambda m: None)
+    streams, ctx = ver.Streams(7, "cpu"), run_context()
+    res = ver.scenario(s, vf, cfg, streams, "cpu", log=lambda m: None, ctx=ctx)
     verified = res.pop("verified")
     res.update(kind=verified.kind, delta=verified.delta,
-               volumes=ver.volumes(s, vf, verified, 10000, streams, "cpu", chunk=3000),
-               compare=ver.compare(s, vf, truth, verified, 10000, streams, "cpu", {"K": 12.0}, chunk=3000),
-               conformal=ver.conformal(s, vf, cfg, streams, "cpu", log=lambda m: None)["curve"])
+               volumes=ver.volumes(s, vf, verified, 10000, streams, "cpu", chunk=3000, ctx=ctx),
+               compare=ver.compare(s, vf, truth, verified, 10000, streams, "cpu", {"K": 12.0}, chunk=3000, ctx=ctx),
+               conformal=ver.conformal(s, vf, cfg, streams, "cpu", log=lambda m: None, ctx=ctx)["curve"])
     if distributed.is_main():
         with open(out, "w") as f:
             json.dump(res, f)

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from reachcli.artifacts import LabelSet, check_system, merge_labels, provenance, read_labels, write_labels
+from reachcli.artifacts import check_system, merge_labels, provenance, read_labels, write_labels
 from reachcli.config import load_config
 from reachcli.errors import ReachError
+from reachcli.labels import LabelSet
 from systems import Drone2D
 
 

@@ -222,7 +222,8 @@ def test_the_vanilla_loss_vanishes_on_the_exact_value_and_only_there(mode):
 def test_distillation_reproduces_labels_it_can_fit(tmp_path):
     """Labels made by a teacher of the student's own architecture (so a perfect fit exists) at uniform states of
     the window: distillation's supervised training reproduces the teacher at fresh states."""
-    from reachcli.artifacts import LabelSet, provenance, system_attrs, write_labels
+    from reachcli.artifacts import provenance, system_attrs, write_labels
+    from reachcli.labels import LabelSet
     from reachcli.model import build_model
     from reachcli.stages.common import build_system
 

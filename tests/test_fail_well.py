@@ -390,10 +390,12 @@ def test_memory_beyond_the_device_is_refused_before_allocating(monkeypatch):
     cfg = load_config(PIPELINE, "smoke").mpc
     need = 60 * 20 * 16 * 1 * 4  # steps (1.2 / 0.02) x states per chunk x samples x controls x float32
     monkeypatch.setattr(memory, "available", lambda device: need - 1)
+    bytes_, what, hint = mpc.memory_need(Drone2D(), cfg)
+    assert bytes_ == need
     with pytest.raises(ReachError, match=r"the MPC \(60 steps x 20 states x 16 samples x 1 controls\) needs at least"):
-        mpc.check_memory(Drone2D(), cfg, torch.device("cpu"))
+        memory.check(bytes_, torch.device("cpu"), what, hint)
     monkeypatch.setattr(memory, "available", lambda device: need)
-    mpc.check_memory(Drone2D(), cfg, torch.device("cpu"))
+    memory.check(bytes_, torch.device("cpu"), what, hint)
 
 
 # ---- 8. the profile in the first line; 9. what a new user trips on -------------------------------------------

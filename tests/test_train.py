@@ -14,7 +14,7 @@ import torch
 from conftest import PIPELINE, ROOT
 
 from reachcli import stages, train
-from reachcli.artifacts import write_labels
+from reachcli.artifacts import stamped, write_labels
 from reachcli.checkpoint import TrainState, load_checkpoint
 from reachcli.config import load_config
 from reachcli.errors import ReachError
@@ -164,7 +164,8 @@ def test_finetune_rollouts_can_start_near_the_boundary(tmp_path, labels):
     vf = load_value_function(pre)
 
     def start_values(*sets):  # |V(0, x)| at the rollout starts of the finetune's label set
-        labels = policy.policy_labels(smoke(*sets), vf.system, vf, 0, "cpu", [])
+        cfg = smoke(*sets)
+        labels = stamped(policy.policy_labels(cfg, vf.system, vf, 0, "cpu"), cfg, vf.system, "policy-labels", [])
         path = write_labels(tmp_path / f"l{len(sets)}.h5", labels)
         lab = read_labels(path, vf.system)
         x = torch.as_tensor(lab.x[abs(lab.t) < 0.005])  # starts whose own label was kept (t0 = 0)
@@ -198,7 +199,7 @@ def test_finetune_relabels_from_the_current_policy(tmp_path, labels):
     lab = [read_labels(p, system) for p in sets]
     assert [int(x.attrs["relabel"]) for x in lab] == [0, 1, 2]
     vf0 = load_value_function(pre)  # the same draws from the starting network: set 0 alone is theirs
-    same = [policy.policy_labels(cfg, system, vf0, i, "cpu", []) for i in (0, 2)]
+    same = [policy.policy_labels(cfg, system, vf0, i, "cpu") for i in (0, 2)]
     assert len(same[0].v) == len(lab[0].v) and np.allclose(same[0].v, lab[0].v, atol=1e-6)
     assert not (len(same[1].v) == len(lab[2].v) and np.allclose(same[1].v, lab[2].v, atol=1e-6))
     assert torch.load(fin, weights_only=True)["labels_path"] == str(sets[-1])

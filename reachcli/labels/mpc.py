@@ -41,10 +41,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from reachcli import distributed, memory
-from reachcli.artifacts import concat_padded
 from reachcli.config import MPCConfig
+from reachcli.context import ONE, RunContext
 from reachcli.errors import ArgumentError, ReachError
+from reachcli.labels import concat_padded
 from reachcli.rng import batch_generator
 from reachcli.rollout import (
     Disturbance,
@@ -490,18 +490,17 @@ def horizon_steps(system: System, cfg: MPCConfig, batch: int, size: int, g: torc
     return torch.full((size,), k, dtype=torch.long, device=g.device)
 
 
-def check_memory(system: System, cfg: MPCConfig, device: torch.device, horizon: float | None = None) -> None:
-    """Refuse before allocating when the perturbed controls of one chunk ``[H, B, N, m]`` (float32, the largest
-    buffer) do not fit in the device's free memory."""
+def memory_need(system: System, cfg: MPCConfig, horizon: float | None = None) -> tuple[int, str, str]:
+    """The bytes of the largest buffer, the perturbed controls of one chunk ``[H, B, N, m]`` (float32), what it
+    is and what lowers it: the stage refuses before allocating when they do not fit in the device's free memory."""
     t_gen = horizon if horizon is not None else (cfg.horizon if cfg.horizon is not None else system.horizon)
     h = max(1, int(math.ceil(t_gen / cfg.dt - 1e-6)))
     need = h * min(cfg.batch_size, cfg.chunk_states, cfg.num_states) * cfg.samples * system.control_dim * 4
     if system.disturbance_dim:  # a game also holds each step's states and costs against the K opponents
         need += (min(cfg.batch_size, cfg.chunk_states, cfg.num_states) * cfg.samples * cfg.disturbance_samples
                  * (system.state_dim + 1) * 4)
-    memory.check(need, torch.device(device), f"the MPC ({h} steps x {min(cfg.batch_size, cfg.chunk_states)} states "
-                 f"x {cfg.samples:,} samples x {system.control_dim} controls)",
-                 "lower mpc.samples, mpc.chunk_states or mpc.batch_size")
+    return (need, f"the MPC ({h} steps x {min(cfg.batch_size, cfg.chunk_states)} states x {cfg.samples:,} samples "
+                  f"x {system.control_dim} controls)", "lower mpc.samples, mpc.chunk_states or mpc.batch_size")
 
 
 def generate(
@@ -547,13 +546,14 @@ def generate(
     return result
 
 
-def generate_shared(system: System, cfg: MPCConfig, seed: int, device, **kwargs) -> dict[str, np.ndarray]:
-    """:func:`generate` with the batches split over the ranks of a torchrun job and gathered in batch order:
-    every rank gets the arrays one process makes (each batch has its own stream)."""
-    if not distributed.active():
+def generate_shared(system: System, cfg: MPCConfig, seed: int, device, ctx: RunContext = ONE,
+                    **kwargs) -> dict[str, np.ndarray]:
+    """:func:`generate` with the batches split over the ranks of ``ctx`` (a torchrun job) and gathered in batch
+    order: every rank gets the arrays one process makes (each batch has its own stream)."""
+    if ctx.world == 1:
         return generate(system, cfg, seed, device, **kwargs)
-    mine = generate(system, cfg, seed, device, batches=distributed.mine(num_batches(cfg)), **kwargs)
-    parts = distributed.gather_objects(mine)
+    mine = generate(system, cfg, seed, device, batches=ctx.mine(num_batches(cfg)), **kwargs)
+    parts = ctx.gather(mine)
     out = {key: concat_padded([p[key] for p in parts])
            for key in ("t", "x", "v", "traj_x", "traj_u", "traj_t0", "batch_horizons")}
     out["seconds"] = np.float64(max(float(p["seconds"]) for p in parts))

@@ -1,7 +1,9 @@
 """Labels that a learned value function guides: refinement (MPC with V as terminal cost and policy,
 spec 2), the finetune's costs of the learned safe policy (spec 4), and the pool of its false positives.
 
-Each function returns a :class:`LabelSet` with its provenance; the stages write them.
+Each function returns a :class:`LabelSet` with the attributes of how it was made; the stages add the provenance
+and the system's attributes and write them. Work shared over torchrun's ranks goes through the ``ctx`` the stage
+gives (:class:`reachcli.context.RunContext`; one process by default).
 """
 
 from __future__ import annotations
@@ -12,11 +14,10 @@ import time
 import numpy as np
 import torch
 
-from reachcli import distributed
-from reachcli.artifacts import LabelSet, provenance, system_attrs
 from reachcli.config import Config
+from reachcli.context import ONE, RunContext
 from reachcli.errors import ReachError
-from reachcli.labels import mpc
+from reachcli.labels import LabelSet, mpc
 from reachcli.labels.bootstrap import bootstrap_labels
 from reachcli.rng import batch_generator, stream_seed
 from reachcli.rollout import learned_disturbance, rollout_trajectory
@@ -24,20 +25,19 @@ from systems.base import System
 
 
 def refinement_labels(config: Config, system: System, vf, t_switch: float, index: int, device,
-                      parents: list) -> LabelSet:
-    """MPC labels over [t_switch - H_R, T] guided by a learned V, bootstrapped (refinement ``index``); under
-    torchrun the MPC batches are split over the ranks and gathered. A game's controls are optimised against the
+                      ctx: RunContext = ONE) -> LabelSet:
+    """MPC labels over [t_switch - H_R, T] guided by a learned V, bootstrapped (refinement ``index``); the MPC
+    batches are split over the ranks of ``ctx`` and gathered. A game's controls are optimised against the
     learned value's d* (:func:`reachcli.labels.mpc.solve_batch`)."""
     big_t = float(system.horizon)
     horizon = min((big_t - t_switch) + config.curriculum.refine_every, big_t)
-    res = mpc.generate_shared(system, config.mpc, stream_seed(config.seed, 1000 + index), device, value_fn=vf,
-                       t_switch=t_switch, horizon=horizon)
+    res = mpc.generate_shared(system, config.mpc, stream_seed(config.seed, 1000 + index), device, ctx, value_fn=vf,
+                              t_switch=t_switch, horizon=horizon)
     t, x, v = bootstrap_labels(system, res["traj_x"], res["traj_t0"], config.mpc.dt,
                                config.bootstrap.keep_initial, config.bootstrap.box_margin)
-    attrs = {**provenance(config, "refine", parents), **system_attrs(system), "dt": config.mpc.dt,
-             "mpc": config.to_dict()["mpc"], "num_states": int(len(res["t"])), "refinement": int(index),
-             "t_switch": float(t_switch), "mpc_horizon": float(horizon), "seconds": float(res["seconds"]),
-             "batch_horizons": res["batch_horizons"].tolist(), "shard": ""}
+    attrs = {"dt": config.mpc.dt, "mpc": config.to_dict()["mpc"], "num_states": int(len(res["t"])),
+             "refinement": int(index), "t_switch": float(t_switch), "mpc_horizon": float(horizon),
+             "seconds": float(res["seconds"]), "batch_horizons": res["batch_horizons"].tolist(), "shard": ""}
     return LabelSet(t=t, x=x, v=v, attrs=attrs)
 
 
@@ -58,12 +58,12 @@ def near_boundary_states(system: System, vf, n: int, t: float, band: float, g: t
     return torch.cat(found)[:n]
 
 
-def policy_labels(config: Config, system: System, vf, index: int, device, parents: list) -> LabelSet:
+def policy_labels(config: Config, system: System, vf, index: int, device, ctx: RunContext = ONE) -> LabelSet:
     """Finetune labels (spec 4): costs of rolling out the learned safe policy, bootstrapped and thinned.
 
     The first half of the batches (and the first) start at t = 0 and roll out over exactly [0, T]
-    (``finetune.dt`` divides T); the others start at a random multiple of dt up to (1 + margin) T. Under
-    torchrun the batches are split over the ranks and gathered. A game's policy plays the learned value's d*
+    (``finetune.dt`` divides T); the others start at a random multiple of dt up to (1 + margin) T. The batches are
+    split over the ranks of ``ctx`` and gathered. A game's policy plays the learned value's d*
     (MADR's opponent): the labels are costs against it, not against the worst disturbance.
     """
     fc = config.finetune
@@ -74,7 +74,7 @@ def policy_labels(config: Config, system: System, vf, index: int, device, parent
     seed = stream_seed(config.seed, 2000 + index)
     ts, xs, vs = [], [], []
     start = time.perf_counter()
-    for b in distributed.mine(nb):  # this rank's batches (all of them in one process)
+    for b in ctx.mine(nb):  # this rank's batches (all of them in one process)
         g = batch_generator(seed, b, device)
         size = min(fc.batch_size, fc.num_states - b * fc.batch_size)
         x0 = system.sample_states(size, g, device=device)
@@ -96,17 +96,15 @@ def policy_labels(config: Config, system: System, vf, index: int, device, parent
         xs.append(x[keep])
         vs.append(v[keep])
     seconds = time.perf_counter() - start
-    if distributed.active():
-        parts = distributed.gather_objects((ts, xs, vs, seconds))
+    if ctx.world > 1:
+        parts = ctx.gather((ts, xs, vs, seconds))
         ts, xs, vs = ([a for p in parts for a in p[i]] for i in range(3))
         seconds = max(p[3] for p in parts)
-    attrs = {**provenance(config, "policy-labels", parents), **system_attrs(system), "dt": fc.dt,
-             "num_states": fc.num_states, "relabel": int(index), "seconds": seconds, "shard": ""}
+    attrs = {"dt": fc.dt, "num_states": fc.num_states, "relabel": int(index), "seconds": seconds, "shard": ""}
     return LabelSet(t=np.concatenate(ts), x=np.concatenate(xs), v=np.concatenate(vs), attrs=attrs)
 
 
-def failure_pool(config: Config, system: System, vf, new: LabelSet, previous: LabelSet | None,
-                 parents: list) -> LabelSet:
+def failure_pool(system: System, vf, new: LabelSet, previous: LabelSet | None) -> LabelSet:
     """The previous pool plus the false positives of ``new`` under ``vf`` (labels bad where the network
     says good): the rare failures that a uniform draw of the labels would rarely show the finetune."""
     v = vf.value(torch.as_tensor(new.t), torch.as_tensor(new.x))
@@ -114,6 +112,5 @@ def failure_pool(config: Config, system: System, vf, new: LabelSet, previous: La
     t, x, val = new.t[keep], new.x[keep], new.v[keep]
     if previous is not None:
         t, x, val = np.concatenate([previous.t, t]), np.concatenate([previous.x, x]), np.concatenate([previous.v, val])
-    attrs = {**provenance(config, "failure-pool", parents), **system_attrs(system),
-             "found": int(keep.sum()), "relabel": int(new.attrs.get("relabel", 0)), "shard": ""}
+    attrs = {"found": int(keep.sum()), "relabel": int(new.attrs.get("relabel", 0)), "shard": ""}
     return LabelSet(t=t, x=x, v=val, attrs=attrs)

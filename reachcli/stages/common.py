@@ -34,9 +34,9 @@ def resolve_device(name: str) -> torch.device:
 
 def run_context(checkpoint_every: int = 0, save: Callable | None = None, kept: Callable[[str], str] | None = None,
                 name: str = "") -> RunContext:
-    """The machinery a training loop gets: rank 0's bar, SIGINT/SIGTERM held around the steps and
+    """The machinery the method gets: rank 0's bar, SIGINT/SIGTERM held around the steps and
     taken between them (under torchrun every rank stops after the step in which some rank held one), the
-    process group's rank, world and all-reduce, and the stage's ``save`` every ``checkpoint_every`` steps.
+    process group's rank, world, all-reduce and gather, and the stage's ``save`` every ``checkpoint_every`` steps.
     ``kept(where)`` says what a rerun resumes from after a stop ``where`` ("at pretrain step 7 of 20")."""
     main, active = distributed.is_main(), distributed.active()
 
@@ -52,4 +52,4 @@ def run_context(checkpoint_every: int = 0, save: Callable | None = None, kept: C
                       guard=signals.deferred, stop=stop, held=lambda: signals.held() or 0, interrupt=interrupt,
                       checkpoint_every=checkpoint_every, save=save, is_main=main, rank=distributed.rank(),
                       world=distributed.world(), all_reduce=distributed.all_reduce_sum,
-                      broadcast=distributed.broadcast_parameters)
+                      broadcast=distributed.broadcast_parameters, gather=distributed.gather_objects)

@@ -10,8 +10,8 @@ import numpy as np
 import torch
 
 from reachcli import groundtruth as gt
+from reachcli import memory
 from reachcli.artifacts import (
-    LabelSet,
     merge_labels,
     provenance,
     read_labels,
@@ -22,7 +22,7 @@ from reachcli.artifacts import (
 from reachcli.config import Config
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.files import exclusive, prepare
-from reachcli.labels import mpc
+from reachcli.labels import LabelSet, mpc
 from reachcli.labels.bootstrap import bootstrap_labels
 from reachcli.progress import bar
 from reachcli.stages.common import build_system, resolve_device
@@ -52,7 +52,8 @@ def gen_mpc(config: Config, out: str | Path, shard: tuple[int, int] | None = Non
     cfg = config.mpc
     std = mpc.noise_std(system, cfg)
     prepare(out)
-    mpc.check_memory(system, cfg, device)
+    need, what, hint = mpc.memory_need(system, cfg)
+    memory.check(need, device, what, hint)
     batches = mpc.shard_batches(cfg, shard) if shard else range(mpc.num_batches(cfg))
     total = sum(min(cfg.batch_size, cfg.num_states - b * cfg.batch_size) for b in batches)
     done = [0]

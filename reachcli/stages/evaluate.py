@@ -15,7 +15,7 @@ from reachcli.config import Config, check_feasible
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.graph import TRAINING, output
 from reachcli.load import load_value_function
-from reachcli.stages.common import build_system, resolve_device
+from reachcli.stages.common import build_system, resolve_device, run_context
 from reachcli.valuefn import ValueFunction
 from systems.base import System
 
@@ -43,11 +43,12 @@ def verify(config: Config, model_path: str | Path, out: str | Path, method: str 
         same_system(ground_truth_path, truth, system, "a ground truth")
     g = ver.Streams(rng.stream_seed(config.seed, 3000), device)  # a stream per chunk: any number of ranks
     log = log if distributed.is_main() else (lambda message: None)
+    ctx = run_context()  # the ranks of torchrun share the rollouts and the volume chunks
     start = time.perf_counter()
-    res = (ver.scenario if method == "scenario" else ver.conformal)(system, vf, vc, g, device, log)
+    res = (ver.scenario if method == "scenario" else ver.conformal)(system, vf, vc, g, device, log, ctx)
     verified = res.pop("verified")
     cb = vc.candidate_batch
-    vols = ver.volumes(system, vf, verified, vc.volume_samples, g, device, chunk=cb)
+    vols = ver.volumes(system, vf, verified, vc.volume_samples, g, device, chunk=cb, ctx=ctx)
     report = {
         "verified_set": verified.kind,  # level | whole_box | empty
         "delta": verified.delta,  # a number for "level", else null
@@ -73,14 +74,15 @@ def verify(config: Config, model_path: str | Path, out: str | Path, method: str 
         **runtime(),
     }
     report["slices"] = {name: {"fixed": fixed, **ver.volumes(system, vf, verified, vc.volume_samples, g, device,
-                                                              fixed, key=201 + i, chunk=cb)}
+                                                              fixed, key=201 + i, chunk=cb, ctx=ctx)}
                         for i, (name, fixed) in enumerate(vc.slices.items())}
     if truth is not None:
         report["ground_truth"] = {"file": str(ground_truth_path),
-                                  **ver.compare(system, vf, truth, verified, vc.volume_samples, g, device, chunk=cb)}
+                                  **ver.compare(system, vf, truth, verified, vc.volume_samples, g, device, chunk=cb,
+                                                ctx=ctx)}
         for i, (name, fixed) in enumerate(vc.slices.items()):
             report["slices"][name]["ground_truth"] = ver.compare(system, vf, truth, verified, vc.volume_samples, g,
-                                                                 device, fixed, key=301 + i, chunk=cb)
+                                                                 device, fixed, key=301 + i, chunk=cb, ctx=ctx)
     report["seconds"] = time.perf_counter() - start
     report["ranks"] = distributed.world()
     if distributed.is_main():

@@ -16,7 +16,7 @@ import torch
 
 from reachcli import checkpoint as ckpt
 from reachcli import distributed, files, rng, signals, train
-from reachcli.artifacts import read_labels, write_labels
+from reachcli.artifacts import read_labels, stamped, write_labels
 from reachcli.config import Config
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.graph import stage_digest
@@ -202,8 +202,9 @@ def curriculum(config: Config, inp: str | Path | None, init: str | Path | None, 
     def refine_hook(t_now: float, st: TrainState) -> train.Labels:
         st.refinements += 1
         path = out.with_name(f"{out.stem}.refine-{st.refinements}.h5")
-        labels = policy.refinement_labels(config, system, NetworkValueFunction(model), t_now, st.refinements,
-                                          device, [str(ckpt.partial_path(out))])  # shared over the ranks
+        labels = stamped(policy.refinement_labels(config, system, NetworkValueFunction(model), t_now, st.refinements,
+                                                  device, run_context()),  # shared over the ranks
+                         config, system, "refine", [str(ckpt.partial_path(out))])
         distributed.on_main(lambda: write_labels(path, labels))
         st.labels_path = str(path)
         return _labels(path, system, device)
@@ -227,7 +228,8 @@ def refine(config: Config, init: str | Path, out: str | Path, time_: float | Non
     t_now = time_ if time_ is not None else train.window_start(config, ck["phase"], int(ck["step"]), big_t)
     index = int(ck.get("refinements", 0)) + (0 if ck.get("pending_refine") else 1)
     vf = load_value_function(init, device=device)
-    return write_labels(out, policy.refinement_labels(config, system, vf, t_now, index, device, [str(init)]))
+    labels = policy.refinement_labels(config, system, vf, t_now, index, device, run_context())
+    return write_labels(out, stamped(labels, config, system, "refine", [str(init)]))
 
 
 @files.exclusive
@@ -254,7 +256,8 @@ def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
         index = st.step // fc.relabel_every
         path = out.with_name(f"{out.stem}.labels-{index}.h5")
         vf = NetworkValueFunction(model)
-        _write_shared(path, lambda: policy.policy_labels(config, system, vf, index, device, [str(init)]))
+        _write_shared(path, lambda: stamped(policy.policy_labels(config, system, vf, index, device, run_context()),
+                                            config, system, "policy-labels", [str(init)]))
         st.labels_path = str(path)
         labels = _labels(path, system, device)
         if fc.failure_fraction <= 0.0:
@@ -267,7 +270,8 @@ def finetune(config: Config, init: str | Path, out: str | Path) -> Path:
             previous = out.with_name(f"{out.stem}.failures-{index - 1}.h5") if index else None
             old = read_labels(previous, system) if previous is not None else None
             parents = [str(path)] + ([str(previous)] if previous is not None else [])
-            write_labels(pool, policy.failure_pool(config, system, vf, read_labels(path, system), old, parents))
+            found = policy.failure_pool(system, vf, read_labels(path, system), old)
+            write_labels(pool, stamped(found, config, system, "failure-pool", parents))
 
         distributed.on_main(write_pool)
         return train.MixedLabels(labels, _labels(pool, system, device), fc.failure_fraction)
