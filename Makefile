@@ -35,8 +35,8 @@ test-fast: $(STAMP)  # everything but the end-to-end pipelines (marked slow)
 
 # ---- the case studies --------------------------------------------------------------------------
 # A case is a pipeline file, pipelines/<case>.yaml or examples/<case>.yaml, whose `case:` section says how it is
-# run and shown (reachcli/case.py); adding one adds its targets here. `reach run` walks the stage graph
-# (reachcli/graph.py) and remakes only what is stale: a stage whose config sections or input files changed.
+# run and shown (reachcli/run/case.py); adding one adds its targets here. `reach run` walks the stage graph
+# (reachcli/run/graph.py) and remakes only what is stale: a stage whose config sections or input files changed.
 #   make <case>                    the pipeline into artifacts/<case>/<profile>[-seed<N>] (PROFILE=, SEED=, DEVICE=)
 #   make artifacts/<case>/<folder>/<file>  one file and what it needs (a folder <profile>-seed<N> runs --seed N)
 #   make <case>-compare, <case>-ablation   the paper's Tables II and III for a case

@@ -14,10 +14,10 @@ import time
 
 import torch
 
-from reachcli import decomposition as dcp
-from reachcli import groundtruth as gt
 from reachcli.config import GroundTruthConfig
-from reachcli.valuefn import GridValueFunction
+from reachcli.method import decomposition as dcp
+from reachcli.method import groundtruth as gt
+from reachcli.method.valuefn import GridValueFunction
 from systems import get_system
 
 

@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from reachcli.certificate import certificate
+from reachcli.method.certificate import certificate
 
 
 def read_run(folder: Path, report: str) -> dict:

@@ -33,13 +33,13 @@ def child(case: str, part: str, device: str, quick: bool) -> dict:
     """One cell: the case's paper profile (the quick one: tiny sizes), timed after a warm-up."""
     import torch
 
-    from reachcli import train
     from reachcli.config import load_config
-    from reachcli.labels import mpc
-    from reachcli.model import build_model
-    from reachcli.rollout import rollout_costs
-    from reachcli.stages import build_system
-    from reachcli.valuefn import NetworkValueFunction
+    from reachcli.method import train
+    from reachcli.method.labels import mpc
+    from reachcli.method.model import build_model
+    from reachcli.method.rollout import rollout_costs
+    from reachcli.method.valuefn import NetworkValueFunction
+    from reachcli.run.stages import build_system
 
     small = {"gen-mpc": ["mpc.samples=20", "mpc.iterations=2"], "train": ["model.width=64", "train.pde_points=2000",
              "train.data_points=500"], "verify": ["verify.dt=0.05"], "ground-truth": []}
@@ -59,8 +59,8 @@ def child(case: str, part: str, device: str, quick: bool) -> dict:
         sync(device)
         rate, unit = n / (time.perf_counter() - t0), "states/s"
     elif part == "train":  # curriculum steps half-way through the window, labels = l(x) at random times
-        from reachcli.checkpoint import TrainState
-        from reachcli.labels import LabelSet
+        from reachcli.method.labels import LabelSet
+        from reachcli.run.checkpoint import TrainState
 
         model = build_model(s, cfg.model, dev)
         opt = train.make_optimizer(model, cfg.train.lr)
@@ -88,7 +88,7 @@ def child(case: str, part: str, device: str, quick: bool) -> dict:
         sync(device)
         rate, unit = n / (time.perf_counter() - t0), "rollouts/s"
     else:  # the ground truth of the paper profile: a grid solve, or the exact decomposition
-        from reachcli import stages
+        from reachcli.run import stages
 
         if quick:
             cfg = load_config(ROOT / "pipelines" / f"{case}.yaml", "smoke", [], device=device)

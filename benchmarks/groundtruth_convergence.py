@@ -16,10 +16,10 @@ from pathlib import Path
 
 import torch
 
-from reachcli import groundtruth as gt
 from reachcli.config import load_config
-from reachcli.stages import build_system
-from reachcli.valuefn import GridValueFunction
+from reachcli.method import groundtruth as gt
+from reachcli.method.valuefn import GridValueFunction
+from reachcli.run.stages import build_system
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -15,7 +15,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from toy_systems import drone2d_exact  # noqa: E402
 
-from reachcli.load import load_value_function  # noqa: E402
+from reachcli.run.load import load_value_function  # noqa: E402
 
 
 def main() -> None:

@@ -14,9 +14,9 @@ import time
 import numpy as np
 import torch
 
-from reachcli import groundtruth as gt
 from reachcli.config import load_config
-from reachcli.stages.common import build_system
+from reachcli.method import groundtruth as gt
+from reachcli.run.stages.common import build_system
 
 
 def main() -> None:

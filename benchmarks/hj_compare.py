@@ -1,4 +1,5 @@
-"""Our torch grid HJ solver (``reachcli.groundtruth``) against ``hj_reachability`` on drone2d: run time and differences.
+"""Our torch grid HJ solver (``reachcli.method.groundtruth``) against ``hj_reachability`` on drone2d: run time and
+differences.
 
 Measures, on this machine's CPU, the wall time of ``groundtruth.solve`` with ``torch.compile`` (first solve, which
 includes the compile, and a second solve) and eager (``ground_truth.compile=false``), loads the hj_reachability
@@ -35,8 +36,8 @@ if "--warm-cache" not in sys.argv:  # a cold torch.compile: inductor's on-disk c
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from reachcli import groundtruth as gt  # noqa: E402
 from reachcli.config import load_config  # noqa: E402
+from reachcli.method import groundtruth as gt  # noqa: E402
 from systems import get_system  # noqa: E402
 
 DOMAIN = "[[-1, 4], [-12, 12], [0, 12]]"

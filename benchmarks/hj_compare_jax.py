@@ -2,7 +2,7 @@
 
 Measures the wall time of ``hj.solve`` (first call, which includes the JIT compile, and a second call) and
 stores V at every stored time (every 0.1 s of time-to-go, 0 .. 1.2 s) in an ``.npz`` that
-``benchmarks/hj_compare.py`` compares with our torch solver. Same scheme as ``reachcli.groundtruth``: WENO5
+``benchmarks/hj_compare.py`` compares with our torch solver. Same scheme as ``reachcli.method.groundtruth``: WENO5
 (eps 1e-6), Lax-Friedrichs, TVD-RK3, CFL 0.75, ghost cells extrapolated away from zero, V <- min(V, l) after
 each full RK step (the ``value_postprocessor``), float32 (``--dtype float64`` turns on JAX's x64 mode: a check that
 the two schemes agree to rounding, free of float32 round-off).

@@ -1,6 +1,7 @@
-"""gen-mpc A/B: another version of reachcli/labels/mpc.py against the working tree's, in one process, interleaved.
+"""gen-mpc A/B: another version of reachcli/method/labels/mpc.py against the working tree's, in one process,
+interleaved.
 
-The other version (default: ``git show HEAD:reachcli/labels/mpc.py``) is loaded as a module of its own that
+The other version (default: ``git show HEAD:reachcli/method/labels/mpc.py``) is loaded as a module of its own that
 imports the rest of reachcli as it is. Each round runs A then B (alternating which goes first) on the same
 settings: ``--states`` states in one batch, every state at the full horizon (as ``mpc_speed.py --sizes
 -1000``), the top-level settings of ``pipelines/<system>.yaml``. Prints every time, the medians in states/s
@@ -25,9 +26,9 @@ sys.path.insert(0, str(ROOT))
 
 
 def load_version(rev: str | None, path: str | None):
-    """The module of ``path``, or of ``git show REV:reachcli/labels/mpc.py``, as ``mpc_ab_other``."""
+    """The module of ``path``, or of ``git show REV:reachcli/method/labels/mpc.py``, as ``mpc_ab_other``."""
     if path is None:
-        src = subprocess.run(["git", "show", f"{rev}:reachcli/labels/mpc.py"], cwd=ROOT, check=True,
+        src = subprocess.run(["git", "show", f"{rev}:reachcli/method/labels/mpc.py"], cwd=ROOT, check=True,
                              capture_output=True, text=True).stdout
         tmp = tempfile.NamedTemporaryFile("w", suffix="_mpc_other.py", delete=False)
         tmp.write(src)
@@ -56,8 +57,8 @@ def main() -> None:
     import torch
 
     from reachcli.config import load_config
-    from reachcli.labels import mpc as new
-    from reachcli.stages import build_system
+    from reachcli.method.labels import mpc as new
+    from reachcli.run.stages import build_system
 
     torch.set_num_threads(a.threads)
     for item in a.b_set:

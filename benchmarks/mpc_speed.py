@@ -26,9 +26,9 @@ def child(size: int, threads: int, device: str, system: str, profile: str) -> di
     import torch
 
     from reachcli.config import load_config
-    from reachcli.labels import mpc
-    from reachcli.labels.bootstrap import bootstrap_labels
-    from reachcli.stages import build_system
+    from reachcli.method.labels import mpc
+    from reachcli.method.labels.bootstrap import bootstrap_labels
+    from reachcli.run.stages import build_system
 
     torch.set_num_threads(threads)
     full = size < 0  # a negative size: one batch, every state at the full horizon T

@@ -47,12 +47,12 @@ def child(case: str, steps: int, threads: int, device: str, system: str, tree: P
     sys.path.insert(0, str(tree))  # the code under test (this checkout or --ab's)
     import torch
 
-    from reachcli import losses, train
-    from reachcli.checkpoint import TrainState
     from reachcli.config import load_config
-    from reachcli.labels import LabelSet
-    from reachcli.model import build_model
-    from reachcli.stages import build_system
+    from reachcli.method import losses, train
+    from reachcli.method.labels import LabelSet
+    from reachcli.method.model import build_model
+    from reachcli.run.checkpoint import TrainState
+    from reachcli.run.stages import build_system
 
     torch.set_num_threads(threads)
     profile, sets = CASES[case]

@@ -30,12 +30,12 @@ def child(a) -> dict:
     sys.path.insert(0, str(a.tree))  # the code under test
     import torch
 
-    from reachcli import valuefn
     from reachcli.config import load_config, scenario_count
-    from reachcli.model import build_model
-    from reachcli.rollout import policy_rollout, steps_to_end
-    from reachcli.stages import build_system
-    from reachcli.valuefn import NetworkValueFunction
+    from reachcli.method import valuefn
+    from reachcli.method.model import build_model
+    from reachcli.method.rollout import policy_rollout, steps_to_end
+    from reachcli.method.valuefn import NetworkValueFunction
+    from reachcli.run.stages import build_system
 
     torch.set_num_threads(a.threads)
     cfg = load_config(ROOT / "pipelines" / f"{a.system}.yaml", a.profile)

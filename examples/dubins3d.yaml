@@ -2,7 +2,7 @@
 # Only what differs from the defaults (reachcli/config.py); run from the project root:
 #   make dubins3d        or   reach gen-mpc --config examples/dubins3d.yaml --profile cpu   (and the other stages)
 system: examples.dubins3d:Dubins3D
-case:                     # how it is run and shown: its plot (reachcli/case.py)
+case:                     # how it is run and shown: its plot (reachcli/run/case.py)
   plot: {x: x, y: y, slices: [all], rollouts: 12}
 
 mpc:

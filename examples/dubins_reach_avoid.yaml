@@ -5,7 +5,7 @@
 # Every learning stage counts the reach-avoid path cost (labels, the brat residual, verify); the safety filter
 # refuses it in one line: it keeps a system out of a failure set, and a liveness filter is not built (issue 33).
 system: examples.dubins_reach_avoid:DubinsReachAvoid
-case:                     # how it is run and shown (reachcli/case.py)
+case:                     # how it is run and shown (reachcli/run/case.py)
   plot: {x: x, y: y, slices: [all]}
 
 ground_truth:

@@ -4,7 +4,7 @@
 # sampled disturbances (refinement: the learned d*), verify every rollout against the learned d* and
 # verify.disturbance_samples sampled ones; the safety filter's episodes play filter.opponent (issue 33).
 system: air3d
-case:                     # how it is run and shown (reachcli/case.py)
+case:                     # how it is run and shown (reachcli/run/case.py)
   plot: {x: x, y: y, slices: [all]}
 
 ground_truth:

@@ -1,7 +1,7 @@
 # Parameterized vertical drone (paper Sec. IV-A): state (z, vz, K), avoid the ground and the ceiling, T = 1.2 s.
 # What differs from the defaults (reachcli/config.py, systems/drone2d.py); top level: the reference run.
 system: drone2d
-case:                     # how the case is run and shown (reachcli/case.py): not part of the config's digest
+case:                     # how the case is run and shown (reachcli/run/case.py): not part of the config's digest
   plot: {x: z, y: vz, fix: {K: 12}, labels: true}
   paper:                  # the paper's Table II (recovered volume %, the CBF's learned volume) and Table III
     compare:

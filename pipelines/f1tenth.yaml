@@ -3,7 +3,7 @@
 #   --set system_params.map=PATH/example_map.yaml --set system_params.start=[0.0,0.0]
 # What differs from the defaults; top level: the reference run (spec 5.3: about 5 h on an RTX 4090).
 system: f1tenth
-case:                     # how the case is run and shown (reachcli/case.py): not part of the config's digest
+case:                     # how the case is run and shown (reachcli/run/case.py): not part of the config's digest
   plot: {x: x, y: y, slices: [all], rollouts: 12}
   filter: true            # the pipeline ends with `reach filter`: the learned value as a safety filter
   paper:

@@ -3,7 +3,7 @@
 # truth by decomposition into 2-D (publisher, subscriber) pairs. The paper's printed form is
 # system_params {mu: 20, alpha: 1, gamma: 0, u_max: 1, r: 0.7071, target: max}. What differs from the defaults.
 system: pubsub
-case:                     # how the case is run and shown (reachcli/case.py): not part of the config's digest
+case:                     # how the case is run and shown (reachcli/run/case.py): not part of the config's digest
   plot: {x: x0, y: x1, slices: [all]}
   paper:
     compare: {vanilla: "38.21 of the true set (MSE 11.27), 1.3 h", proposed: "97.14 (MSE 0.0062), 2.8 h"}

@@ -2,7 +2,7 @@
 # (R = 0.5 m) on the z axis, T = 1 s. What differs from the defaults; top level: the reference run (about
 # 3 h on an RTX 4090). There is no grid ground truth in 13 dimensions.
 system: quadrotor
-case:                     # how the case is run and shown (reachcli/case.py): not part of the config's digest
+case:                     # how the case is run and shown (reachcli/run/case.py): not part of the config's digest
   plot: {x: px, y: py, slices: [all], rollouts: 16}
   paper:
     compare: {vanilla: "71.26, 1.6 h", distillation: "42.99, 2.5 h", neural_cbf: "51.70 learned, 6.0 h",

@@ -4,7 +4,7 @@
 # quadrotor run (the reference has no run of this variant, so the quadrotor's: about 3 h on an RTX 4090). There is
 # no grid ground truth in 13 dimensions and the paper reports no number for it: verified volume only.
 system: quadrotor_ra
-case:                     # how the case is run and shown (reachcli/case.py): not part of the config's digest
+case:                     # how the case is run and shown (reachcli/run/case.py): not part of the config's digest
   truth: none
   plot: {x: px, y: py, slices: [all], rollouts: 16}
 

@@ -1,4 +1,4 @@
-"""The ``reach`` command: a subcommand per stage of the graph (reachcli/graph.py), and the walks over it.
+"""The ``reach`` command: a subcommand per stage of the graph (reachcli/run/graph.py), and the walks over it.
 
 Flags are named here and nowhere else: a stage reports a bad argument by its parameter name
 (:class:`ArgumentError`) and :func:`main` says which flag gave it. Every error a user can cause is a
@@ -17,10 +17,10 @@ from typing import Annotated
 
 import typer
 
-from reachcli import graph, runner
-from reachcli.case import find_config
 from reachcli.errors import ArgumentError, ReachError
-from reachcli.options import COMMON, CONFIG_FLAGS, FILES, FLAGS, OWN, Case, main_rank, opt, say, show
+from reachcli.run import graph, runner
+from reachcli.run.case import find_config
+from reachcli.run.options import COMMON, CONFIG_FLAGS, FILES, FLAGS, OWN, Case, main_rank, opt, say, show
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Learned Hamilton-Jacobi reachability with MPC guidance: safe sets of robots, stage by stage.")
@@ -64,7 +64,7 @@ def _stage_command(st: graph.Stage) -> None:
     files = [opt(p, Path | None, FILES[p]) for p in st.files]
 
     def run(case: Case, out: Path | None = None, **kw) -> None:
-        from reachcli.stages.data import parse_shard
+        from reachcli.run.stages.data import parse_shard
 
         case.resolve()
         given = {p: kw.pop(p) for p in st.files}
@@ -92,7 +92,7 @@ for _st in graph.STAGES:
                                                           help="Stage names, or files artifacts/<case>/<profile>"
                                                                "[-seed<N>]/<file>; default: the case's pipeline.")])])
 def run_cmd(case: Case, targets: list[str] | None = None) -> None:
-    from reachcli import distributed, stages
+    from reachcli.run import distributed, stages
 
     distributed.refuse("run")
     files = [graph.parse_folder(t) for t in targets or [] if "/" in t]
@@ -119,7 +119,7 @@ def run_cmd(case: Case, targets: list[str] | None = None) -> None:
 def ablation_cmd(case: Case, variants: list[str] | None = None) -> None:
     import importlib
 
-    abl = importlib.import_module("reachcli.stages.ablation")  # the module: reachcli.stages.ablation is its function
+    abl = importlib.import_module("reachcli.run.stages.ablation")  # the module: stages.ablation is its function
 
     case.start("ablation", case.folder / "ablation")
     rows = abl.ablation(case.config_with, case.folder, variants, log=say, case=case.spec)
@@ -132,7 +132,7 @@ def ablation_cmd(case: Case, variants: list[str] | None = None) -> None:
                                    opt("all_", bool, "Gather every case's compare.json of the profile.", False,
                                        flag="--all")])
 def compare_cmd(case: Case, methods: list[str] | None = None, all_: bool = False) -> None:
-    from reachcli.stages import compare as cmp
+    from reachcli.run.stages import compare as cmp
 
     if all_:
         typer.echo(cmp.gather("artifacts", case.args[2] or "cpu"))
@@ -151,7 +151,7 @@ def compare_cmd(case: Case, methods: list[str] | None = None, all_: bool = False
                   opt("gpus", int, "GPUs (torchrun ranks) per training and verify job.", 1),
                   opt("dry_run", bool, "Run the DAG's commands here in dependency order.", False)])
 def slurm_cmd(case: Case, out: Path | None = None, shards: int = 4, gpus: int = 1, dry_run: bool = False) -> None:
-    from reachcli import slurm
+    from reachcli.run import slurm
 
     _, _, profile, sets, seed, _ = case.args
     jobs = slurm.plan(case.cfg, case.spec, case.source, profile, seed, case.folder, shards, case.cfg.device,
@@ -182,7 +182,7 @@ def config_cmd(case: Case) -> None:
 @app.command("summary")
 def summary_cmd(folder: Annotated[Path, typer.Argument(help="A case's artifact folder, e.g. artifacts/drone2d/cpu.")]):
     """The table a pipeline ends with: volumes, delta, MSE, FP rate, true safe volume, time per stage."""
-    from reachcli import stages
+    from reachcli.run import stages
 
     typer.echo(stages.summary(folder))
 
@@ -193,7 +193,7 @@ def results_cmd(
     root: Annotated[Path, typer.Option("--root", help="The artifacts folder.")] = Path("artifacts"),
 ) -> None:
     """Every case's pipeline run (its verify.json) as one markdown table, with date, commit and threads."""
-    from reachcli.report import results
+    from reachcli.run.report import results
 
     typer.echo(results(root, profile))
 
@@ -213,8 +213,8 @@ def systems_cmd() -> None:
 def merge_cmd(files: Annotated[list[Path], typer.Argument(help="The shard files of one gen-mpc run.")],
               out: Annotated[Path, typer.Option("--out", help="The merged label set.")]) -> None:
     """Join the label-set shards i/n of one gen-mpc run into the set the unsharded run makes."""
-    from reachcli import stages
-    from reachcli.artifacts import read_attrs
+    from reachcli.run import stages
+    from reachcli.run.artifacts import read_attrs
 
     path = stages.merge(files, out)
     show(f"wrote {path}: {read_attrs(path)['num_labels']} labels from {len(files)} shards")
@@ -229,7 +229,7 @@ def export_cmd(
                          "the checkpoint, where there is one).")] = None,
 ) -> None:
     """The learned value as a self-contained program: ``V, dVdx = program(t, x)`` (torch.export, CPU, float32)."""
-    from reachcli.export import export_program
+    from reachcli.run.export import export_program
 
     path = export_program(checkpoint, out, verify_json=verify_json)
     show(f"wrote {path}: program(t [B], x [B, n]) -> (V [B], grad V [B, n]), {path.stat().st_size / 1e6:.2f} MB; "
@@ -239,7 +239,7 @@ def export_cmd(
 @app.command("info")
 def info_cmd(file: Annotated[Path, typer.Argument(help="An artifact: label set, ground truth or checkpoint.")]) -> None:
     """Print an artifact's attributes and the shapes and sizes of its datasets (a checkpoint's phase and step)."""
-    from reachcli.report import info
+    from reachcli.run.report import info
 
     typer.echo(info(file))
 
@@ -256,7 +256,7 @@ def _say_interrupted(signum: int, kept: str | None) -> None:
 def main() -> None:
     """Console entry point: user errors become one line on stderr and exit code 2; SIGINT and SIGTERM one line
     and 128 + the signal's number (a training stage checkpoints first)."""
-    from reachcli import signals
+    from reachcli.run import signals
 
     signals.install()
     try:
@@ -279,7 +279,7 @@ def main() -> None:
             sys.exit(e.exit_code)
         if type(e).__name__ == "Abort":
             _say_interrupted(2, None)
-        from reachcli.memory import out_of_memory_message
+        from reachcli.run.memory import out_of_memory_message
 
         if (why := out_of_memory_message(e)) is not None:
             say(f"reach: error: {why}")

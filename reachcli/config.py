@@ -403,7 +403,7 @@ def load_config(
     if path is not None:
         data = read_yaml(Path(path))
     profiles = data.pop("profiles", {}) or {}
-    data.pop("case", None)  # how the case is run and shown (reachcli/case.py), not a number of the config
+    data.pop("case", None)  # how the case is run and shown (reachcli/run/case.py), not a number of the config
     if not isinstance(profiles, dict):
         raise ReachError(f"{source}: 'profiles' must be a mapping of profile name to overrides")
     if profile is not None:

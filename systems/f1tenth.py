@@ -200,7 +200,7 @@ class F1Tenth(ControlAffineSystem):
         """Pure pursuit on the centreline at an aggressive speed profile (the standard F1TENTH racer): it
         takes corners at twice the lateral acceleration the tyres hold (mu g), so it crashes. A map without a
         centreline CSV drives the line midway between its walls, counter-clockwise."""
-        from reachcli.pursuit import PurePursuit
+        from reachcli.method.pursuit import PurePursuit
 
         return PurePursuit(self.track.derive_centreline(), self.lf + self.lr, lookahead=1.5, speed=9.0,
                            lateral_accel=2.0 * self.mu * self.gravity, lookahead_time=0.15,

@@ -74,9 +74,9 @@ def _config_of(name: str) -> Path:
 def _make(name: str, root: Path) -> dict:
     """The case's smoke pipeline in ``root/artifacts/<case>/smoke``, as ``reach run --config <case> --profile smoke``
     makes it (the CLI's run command is this walk of the runner), in this process: no interpreter to start."""
-    from reachcli import graph, runner
-    from reachcli.case import read_case
     from reachcli.config import load_config
+    from reachcli.run import graph, runner
+    from reachcli.run.case import read_case
 
     if root.exists():
         shutil.rmtree(root)  # what an interrupted or failed build left

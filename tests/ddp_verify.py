@@ -6,12 +6,12 @@ import sys
 
 import torch
 
-from reachcli import distributed
-from reachcli import groundtruth as gt
-from reachcli import verify as ver
 from reachcli.config import GroundTruthConfig, VerifyConfig
-from reachcli.stages.common import run_context
-from reachcli.valuefn import GridValueFunction
+from reachcli.method import groundtruth as gt
+from reachcli.method import verify as ver
+from reachcli.method.valuefn import GridValueFunction
+from reachcli.run import distributed
+from reachcli.run.stages.common import run_context
 from systems import Drone2D
 
 

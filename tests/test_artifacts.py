@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from reachcli.artifacts import check_system, merge_labels, provenance, read_labels, write_labels
 from reachcli.config import load_config
 from reachcli.errors import ReachError
-from reachcli.labels import LabelSet
+from reachcli.method.labels import LabelSet
+from reachcli.run.artifacts import check_system, merge_labels, provenance, read_labels, write_labels
 from systems import Drone2D
 
 
@@ -98,8 +98,8 @@ def test_merge_checks_the_shards(tmp_path):
 def test_label_sets_say_what_horizon_each_mpc_batch_had(tmp_path):
     """At the reference's mpc.dt 0.034 for pubsub, T = 1 is not a whole number of steps: the full horizon is
     ceil(1 / 0.034) = 30 steps, 1.02 s, and the label set says so for every batch."""
-    from reachcli import stages
-    from reachcli.artifacts import read_attrs
+    from reachcli.run import stages
+    from reachcli.run.artifacts import read_attrs
 
     cfg = load_config(Path(__file__).resolve().parents[1] / "pipelines" / "pubsub.yaml", "smoke",
                       ["mpc.dt=0.034", "mpc.num_states=60", "mpc.batch_size=10"])

@@ -8,8 +8,8 @@ import torch
 from toy_systems import drone2d_exact, replay_controls
 
 from reachcli.config import MPCConfig
-from reachcli.labels import mpc
-from reachcli.labels.bootstrap import bootstrap_labels
+from reachcli.method.labels import mpc
+from reachcli.method.labels.bootstrap import bootstrap_labels
 from systems import Drone2D
 
 NAN = math.nan

@@ -10,11 +10,11 @@ import torch
 from conftest import ROOT
 from test_cli import one_line_error, reach
 
-from reachcli import plots, stages
-from reachcli.artifacts import read_labels
 from reachcli.config import load_config
 from reachcli.errors import ReachError
-from reachcli.load import load_value_function
+from reachcli.run import plots, stages
+from reachcli.run.artifacts import read_labels
+from reachcli.run.load import load_value_function
 
 
 def _pipeline(case: str, tmp_path, ground_truth: bool):
@@ -127,9 +127,9 @@ def test_a_users_own_system_runs_the_whole_chain(tmp_path):
 @pytest.mark.slow
 def test_f1tenth_smoke_pipeline_and_its_safety_filter(tmp_path):
     """The car's chain on its own circuit, the x-y slice over the track, a short filter run and the export."""
-    from reachcli.certificate import certificate
-    from reachcli.export import load_program
-    from reachcli.stages import filter as flt
+    from reachcli.method.certificate import certificate
+    from reachcli.run.export import load_program
+    from reachcli.run.stages import filter as flt
 
     cfg, p, report = _pipeline("f1tenth", tmp_path, ground_truth=False)
     system = stages.build_system(cfg)

@@ -5,10 +5,10 @@ import pytest
 import torch
 from toy_systems import DoubleIntegrator, Pendulum
 
-from reachcli.cbf import BarrierNetwork, CBFValueFunction, cbf_loss, decrease_margin, make_optimizer, train_cbf
 from reachcli.config import ModelConfig
-from reachcli.rollout import rollout_costs
-from reachcli.valuefn import autograd_value_and_gradient
+from reachcli.method.cbf import BarrierNetwork, CBFValueFunction, cbf_loss, decrease_margin, make_optimizer, train_cbf
+from reachcli.method.rollout import rollout_costs
+from reachcli.method.valuefn import autograd_value_and_gradient
 
 
 def braking_barrier(x):
@@ -124,9 +124,9 @@ def test_an_interrupted_training_resumes_bit_for_bit():
     import copy
     import signal
 
-    from reachcli import signals
-    from reachcli.stages.common import run_context
-    from reachcli.train import TrainState
+    from reachcli.method.train import TrainState
+    from reachcli.run import signals
+    from reachcli.run.stages.common import run_context
 
     s = DoubleIntegrator()
     x_safe = box_states(s, 500)[:200].float()

@@ -6,9 +6,9 @@ import json
 
 import pytest
 
-from reachcli import report as rep
-from reachcli.artifacts import write_json
-from reachcli.certificate import certificate, table_fields
+from reachcli.method.certificate import certificate, table_fields
+from reachcli.run import report as rep
+from reachcli.run.artifacts import write_json
 
 HELD = {"method": "scenario", "epsilon": 1e-3, "beta": 1e-16, "verified_set": "level", "delta": 0.4,
         "guarantee_holds": True, "converged": True, "learned_volume": 0.5, "recovered_volume": 0.3171,
@@ -73,8 +73,8 @@ def test_the_summary_and_the_results_table_show_no_recovered_volume(tmp_path):
 def test_compare_and_ablation_rows_show_no_recovered_volume():
     import importlib
 
-    ablation = importlib.import_module("reachcli.stages.ablation")  # the package exports the stage functions
-    compare = importlib.import_module("reachcli.stages.compare")
+    ablation = importlib.import_module("reachcli.run.stages.ablation")  # the package exports the stage functions
+    compare = importlib.import_module("reachcli.run.stages.compare")
 
     fields = table_fields(FAILED)
     assert fields["recovered_volume"] is None and fields["recovered_of_true"] is None
@@ -95,9 +95,9 @@ def test_compare_and_ablation_rows_show_no_recovered_volume():
 def test_a_plot_draws_no_verified_contour_for_a_failed_guarantee(tmp_path, monkeypatch):
     from test_safety_filter import write_exact_checkpoint
 
-    from reachcli import plots
     from reachcli.config import load_config
-    from reachcli.stages import evaluate
+    from reachcli.run import plots
+    from reachcli.run.stages import evaluate
 
     ck = write_exact_checkpoint(tmp_path / "v.h5")
     cfg = load_config(None, None, [], system="test_safety_filter:WallRacer")
@@ -111,7 +111,7 @@ def test_a_plot_draws_no_verified_contour_for_a_failed_guarantee(tmp_path, monke
 
 
 def test_a_report_records_the_commit_and_date_of_its_code():
-    from reachcli.artifacts import code_commit, runtime
+    from reachcli.run.artifacts import code_commit, runtime
 
     r = runtime()
     assert r["commit"] == code_commit() and r["created"][:4] == "2026" or r["created"][:2] == "20"
@@ -126,9 +126,9 @@ def test_a_file_is_made_with_the_stages_settings_when_its_stored_config_says_so(
     import torch
     from conftest import PIPELINE
 
-    from reachcli.checkpoint import FORMAT
     from reachcli.config import load_config
-    from reachcli.runner import made_with
+    from reachcli.run.checkpoint import FORMAT
+    from reachcli.run.runner import made_with
 
     cfg = load_config(PIPELINE, "smoke")
     edited = load_config(PIPELINE, "smoke", ["curriculum.steps=41"])

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from conftest import PIPELINE, ROOT
 
-from reachcli.artifacts import read_labels
+from reachcli.run.artifacts import read_labels
 
 STAGES = ["gen-mpc", "bootstrap", "pretrain", "curriculum", "refine", "finetune", "verify", "ground-truth"]
 
@@ -74,7 +74,7 @@ def test_smoke_pipeline(tmp_path, smoke_case):
 
 def test_report_says_when_the_rounds_did_not_converge():
     """A scenario run whose last round still found violations says so (the JSON's converged: false)."""
-    from reachcli.report import format_report
+    from reachcli.run.report import format_report
 
     rd = [{"round": 1, "delta": math.inf, "samples": 10, "drawn": 10, "violations": 3},
           {"round": 2, "delta": -0.1, "samples": 10, "drawn": 30, "violations": 1}]
@@ -87,7 +87,7 @@ def test_report_says_when_the_rounds_did_not_converge():
 
 def test_the_report_shows_the_conformal_curve_beside_the_scenario_delta():
     """One rare failure sets the scenario delta; the curve of round 1 says how safe the rest of the set is."""
-    from reachcli.report import format_report
+    from reachcli.run.report import format_report
 
     curve = [{"set": "whole_box", "delta": None, "in_set": 75683, "violations": 3670, "volume": 1.0, "epsilon": 0.05},
              {"set": "level", "delta": 0.0, "in_set": 67000, "violations": 40, "volume": 0.885, "epsilon": 1.1e-3},

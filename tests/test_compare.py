@@ -7,13 +7,13 @@ import pytest
 import torch
 from conftest import PIPELINE
 
-from reachcli import stages
-from reachcli.artifacts import read_attrs
-from reachcli.case import read_case
-from reachcli.checkpoint import load_checkpoint, network
 from reachcli.config import load_config
 from reachcli.errors import ReachError
-from reachcli.stages import compare
+from reachcli.run import stages
+from reachcli.run.artifacts import read_attrs
+from reachcli.run.case import read_case
+from reachcli.run.checkpoint import load_checkpoint, network
+from reachcli.run.stages import compare
 
 
 def test_every_baseline_gets_the_proposed_methods_training_steps():
@@ -96,7 +96,7 @@ def test_compare_end_to_end_on_the_smoke_profile(tmp_path, smoke_case):
 @pytest.mark.slow
 def test_the_ablation_runs_for_a_case_without_a_ground_truth(tmp_path):
     """Table III for the quadrotor (no grid in 13-D): the variants train and verify; MSE and FP stay empty."""
-    from reachcli.stages.ablation import ablation, format_table
+    from reachcli.run.stages.ablation import ablation, format_table
 
     path = PIPELINE.parent / "quadrotor.yaml"
     rows = ablation(lambda more: load_config(path, "smoke", more), tmp_path, ["full", "no finetuning"],
@@ -115,8 +115,8 @@ def test_an_interrupted_barrier_training_resumes_from_its_partial_checkpoint(tmp
     barrier of an uninterrupted run; a partial of other settings is not resumed."""
     import signal
 
-    from reachcli import signals
-    from reachcli.stages.common import build_system
+    from reachcli.run import signals
+    from reachcli.run.stages.common import build_system
 
     cfg = load_config(PIPELINE, "smoke")
     system = build_system(cfg)
@@ -196,8 +196,8 @@ def test_the_vanilla_loss_vanishes_on_the_exact_value_and_only_there(mode):
     """Vanilla's training step (the curriculum with its overrides: PDE only, no labels) on the exact value: zero
     loss and zero gradient; off it by a representable term, a positive loss whose gradient points back. Reach
     too: pubsub's vanilla row is the only reach problem the comparison trains."""
-    from reachcli.checkpoint import TrainState
-    from reachcli.train import train_step
+    from reachcli.method.train import train_step
+    from reachcli.run.checkpoint import TrainState
 
     base = load_config(PIPELINE, "smoke")
     cfg = load_config(PIPELINE, "smoke", [*compare.overrides("vanilla", base), "train.pde_points=4000"])
@@ -222,10 +222,10 @@ def test_the_vanilla_loss_vanishes_on_the_exact_value_and_only_there(mode):
 def test_distillation_reproduces_labels_it_can_fit(tmp_path):
     """Labels made by a teacher of the student's own architecture (so a perfect fit exists) at uniform states of
     the window: distillation's supervised training reproduces the teacher at fresh states."""
-    from reachcli.artifacts import provenance, system_attrs, write_labels
-    from reachcli.labels import LabelSet
-    from reachcli.model import build_model
-    from reachcli.stages.common import build_system
+    from reachcli.method.labels import LabelSet
+    from reachcli.method.model import build_model
+    from reachcli.run.artifacts import provenance, system_attrs, write_labels
+    from reachcli.run.stages.common import build_system
 
     shape = ["model.omega=3", "model.width=32", "model.hidden_layers=2", "train.lr=3e-3", "train.data_points=256"]
     base = load_config(PIPELINE, "smoke", shape)

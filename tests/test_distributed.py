@@ -12,8 +12,8 @@ import pytest
 import torch
 from conftest import PIPELINE, ROOT
 
-from reachcli import distributed, stages
 from reachcli.config import load_config
+from reachcli.run import distributed, stages
 
 SMOKE = ["--config", str(PIPELINE), "--profile", "smoke"]
 

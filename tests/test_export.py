@@ -10,12 +10,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from reachcli.checkpoint import TrainState, save_checkpoint
 from reachcli.config import ModelConfig, load_config
 from reachcli.errors import ArgumentError, ReachError
-from reachcli.export import export_program, load_program
-from reachcli.load import load_value_function
-from reachcli.model import build_model
+from reachcli.method.model import build_model
+from reachcli.run.checkpoint import TrainState, save_checkpoint
+from reachcli.run.export import export_program, load_program
+from reachcli.run.load import load_value_function
 from systems import get_system
 from systems.base import ControlAffineSystem
 
@@ -230,7 +230,7 @@ def test_boundary_with_python_branches_is_refused(tmp_path):
 def test_program_carries_the_certificate_of_its_verify_report(exported, tmp_path):
     """``--verify``: the program's reach.json holds the report's certificate, readable with torch alone; a failed
     guarantee is carried as failed, with no delta for a filter to use."""
-    from reachcli.artifacts import write_json
+    from reachcli.run.artifacts import write_json
 
     ck, _ = exported("drone2d")
     report = {"verified_set": "level", "delta": 0.42, "epsilon": 1e-3, "beta": 1e-16, "guarantee_holds": True,

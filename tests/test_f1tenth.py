@@ -101,7 +101,7 @@ def test_the_control_caps(car):
 
 @pytest.mark.parametrize("dt", [0.0025, 0.02, 0.05])
 def test_full_braking_never_takes_the_speed_below_the_box(car, dt):
-    from reachcli.rollout import step
+    from reachcli.method.rollout import step
 
     x = _states(car, 64, 4)
     x[:, 3] = torch.linspace(0.1, 10.0, 64, dtype=torch.float64)

@@ -19,11 +19,11 @@ import pytest
 import torch
 from conftest import PIPELINE, ROOT
 
-from reachcli import files, signals, stages
-from reachcli.artifacts import read_json, write_json
-from reachcli.checkpoint import load_checkpoint
 from reachcli.config import load_config
 from reachcli.errors import ReachError
+from reachcli.run import files, signals, stages
+from reachcli.run.artifacts import read_json, write_json
+from reachcli.run.checkpoint import load_checkpoint
 
 SMOKE = ("--config", PIPELINE, "--profile", "smoke")
 
@@ -158,9 +158,9 @@ def _no_work(*a, **k):
 
 @pytest.mark.parametrize("where", ["under_a_file", "a_folder"])
 def test_an_unwritable_output_fails_before_the_work(tmp_path, chain, monkeypatch, where):
-    from reachcli import train
-    from reachcli.labels import mpc
-    from reachcli.stages import data, evaluate
+    from reachcli.method import train
+    from reachcli.method.labels import mpc
+    from reachcli.run.stages import data, evaluate
 
     blocker = tmp_path / "file"
     blocker.write_text("x")
@@ -383,8 +383,8 @@ def test_info_reads_a_verify_report(tmp_path, chain):
 
 
 def test_memory_beyond_the_device_is_refused_before_allocating(monkeypatch):
-    from reachcli import memory
-    from reachcli.labels import mpc
+    from reachcli.method.labels import mpc
+    from reachcli.run import memory
     from systems.drone2d import Drone2D
 
     cfg = load_config(PIPELINE, "smoke").mpc
@@ -422,7 +422,7 @@ def test_reach_config_prints_the_effective_config_that_loads_back(tmp_path):
 
 
 def test_progress_prints_plain_lines_when_not_a_terminal(monkeypatch, capsys):
-    from reachcli import progress
+    from reachcli.run import progress
 
     monkeypatch.delenv("REACH_NO_PROGRESS", raising=False)
     monkeypatch.setenv("REACH_LOG_EVERY", "0")

@@ -7,9 +7,9 @@ import math
 import pytest
 import torch
 
-from reachcli import groundtruth as gt
 from reachcli.config import GroundTruthConfig
-from reachcli.valuefn import GridValueFunction
+from reachcli.method import groundtruth as gt
+from reachcli.method.valuefn import GridValueFunction
 from systems import get_system
 
 
@@ -166,7 +166,7 @@ def test_the_neural_cbf_refuses_a_game_in_one_line(tmp_path):
 
     from reachcli.config import load_config
     from reachcli.errors import ReachError
-    from reachcli.stages.compare import _cbf_row
+    from reachcli.run.stages.compare import _cbf_row
 
     cfg = load_config(ROOT / "pipelines" / "air3d.yaml", "smoke")
     with pytest.raises(ReachError, match=r"compare: air3d is a game \(it has a disturbance\); the neural CBF"):
@@ -178,8 +178,8 @@ def test_compare_says_why_it_runs_no_neural_cbf_row():
     from conftest import ROOT
 
     from reachcli.config import load_config
-    from reachcli.stages.common import build_system
-    from reachcli.stages.compare import cbf_refusal, format_table
+    from reachcli.run.stages.common import build_system
+    from reachcli.run.stages.compare import cbf_refusal, format_table
 
     air = build_system(load_config(ROOT / "pipelines" / "air3d.yaml", "smoke"))
     ra = build_system(load_config(ROOT / "examples" / "dubins_reach_avoid.yaml", "smoke"))

@@ -11,9 +11,9 @@ import torch
 from test_safety_filter import ExactDI, WallRacer
 
 from reachcli.errors import ReachError
-from reachcli.safety_filter import SafetyFilter
-from reachcli.stages import filter as stage
-from reachcli.valuefn import ValueFunction
+from reachcli.method.safety_filter import SafetyFilter
+from reachcli.method.valuefn import ValueFunction
+from reachcli.run.stages import filter as stage
 
 WIND = 0.5
 
@@ -149,8 +149,8 @@ def test_episode_opponents():
 def test_the_stage_plays_the_configured_opponent_and_refuses_reach_avoid(tmp_path):
     from conftest import ROOT
 
-    from reachcli.artifacts import system_attrs, write_groundtruth
     from reachcli.config import load_config
+    from reachcli.run.artifacts import system_attrs, write_groundtruth
 
     s = WindyWall()
     axes = [np.linspace(-1.0, 2.0, 61), np.linspace(-2.0, 2.0, 81)]

@@ -8,12 +8,12 @@ import pytest
 import torch
 from test_games import _solve
 
-from reachcli import losses, verify
 from reachcli.config import MPCConfig, VerifyConfig
-from reachcli.labels import mpc
-from reachcli.labels.bootstrap import bootstrap_labels
-from reachcli.rollout import PathCost, policy_rollout, rollout_trajectory, step
-from reachcli.valuefn import ValueFunction
+from reachcli.method import losses, verify
+from reachcli.method.labels import mpc
+from reachcli.method.labels.bootstrap import bootstrap_labels
+from reachcli.method.rollout import PathCost, policy_rollout, rollout_trajectory, step
+from reachcli.method.valuefn import ValueFunction
 from systems import get_system
 from systems.base import ControlAffineSystem
 
@@ -157,8 +157,8 @@ def test_a_reach_avoid_networks_value_is_clipped_to_the_values_bounds(dubins_ra_
     """V in [-g, max(l, -g)] holds for the true reach-avoid value (the grid truth, checked here); the network's value
     is clipped to it, so it is never farther from the truth than the raw network's; an avoid network is untouched."""
     from reachcli.config import ModelConfig
-    from reachcli.model import ValueNetwork
-    from reachcli.valuefn import NetworkValueFunction
+    from reachcli.method.model import ValueNetwork
+    from reachcli.method.valuefn import NetworkValueFunction
 
     s = get_system(DUBINS_RA)
     torch.manual_seed(0)
@@ -309,10 +309,10 @@ def test_smoke_chain_of_a_game_and_a_reach_avoid_problem(case, tmp_path):
     the smoke profiles; the game's report names its opponents, the reach-avoid's labels are path costs."""
     from conftest import ROOT
 
-    from reachcli import runner, stages
-    from reachcli.artifacts import read_labels
-    from reachcli.case import read_case
     from reachcli.config import load_config
+    from reachcli.run import runner, stages
+    from reachcli.run.artifacts import read_labels
+    from reachcli.run.case import read_case
 
     path = ROOT / ("pipelines/air3d.yaml" if case == "air3d" else "examples/dubins_reach_avoid.yaml")
     cfg = load_config(path, "smoke")

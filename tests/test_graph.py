@@ -16,11 +16,11 @@ import torch
 import yaml
 from conftest import PIPELINE, ROOT
 
-from reachcli import graph, runner
-from reachcli.case import CaseSpec, all_cases, find_config, read_case
-from reachcli.checkpoint import FORMAT
 from reachcli.config import load_config
 from reachcli.errors import ReachError
+from reachcli.run import graph, runner
+from reachcli.run.case import CaseSpec, all_cases, find_config, read_case
+from reachcli.run.checkpoint import FORMAT
 
 
 def test_every_stage_reads_the_system_and_every_config_section_is_read():
@@ -158,7 +158,7 @@ def test_the_model_a_walk_verifies_and_bad_targets():
 def test_every_case_file_declares_a_case_the_graph_can_walk(tmp_path):
     """pipelines/ and examples/ are the list of cases: each reads, its plot names states of its system, and its
     pipeline has a truth exactly where the system has one (a grid up to 4-D or a decomposition)."""
-    from reachcli.stages.common import build_system
+    from reachcli.run.stages.common import build_system
 
     assert {"drone2d", "quadrotor", "pubsub", "f1tenth", "dubins3d"} <= set(all_cases())
     for name in all_cases():

@@ -5,10 +5,10 @@ import pytest
 import torch
 from toy_systems import DoubleIntegrator, Pendulum, drone2d_exact
 
-from reachcli import groundtruth as gt
 from reachcli.config import GroundTruthConfig, load_config
 from reachcli.errors import ReachError
-from reachcli.valuefn import GridValueFunction
+from reachcli.method import groundtruth as gt
+from reachcli.method.valuefn import GridValueFunction
 from systems import Drone2D
 from systems.base import ControlAffineSystem
 

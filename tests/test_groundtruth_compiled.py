@@ -2,7 +2,7 @@
 every system with a grid truth; and drone2d's compiled truth at the cpu profile's spacing against its exact value.
 
 A grid truth once changed by 0.23 under torch.compile (inductor miscompiled the costate's in-place column
-writes, reachcli.groundtruth.hamiltonian_rate) while every solver test ran eager: these tests compile.
+writes, reachcli.method.groundtruth.hamiltonian_rate) while every solver test ran eager: these tests compile.
 """
 
 from dataclasses import replace
@@ -13,11 +13,11 @@ import pytest
 import torch
 from toy_systems import drone2d_exact
 
-from reachcli import decomposition
-from reachcli import groundtruth as gt
 from reachcli.config import load_config
-from reachcli.stages.common import build_system
-from reachcli.valuefn import GridValueFunction
+from reachcli.method import decomposition
+from reachcli.method import groundtruth as gt
+from reachcli.method.valuefn import GridValueFunction
+from reachcli.run.stages.common import build_system
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow  # each compiles a solver step (15-55 s cold)

@@ -4,7 +4,7 @@ import pytest
 import torch
 from toy_systems import DoubleIntegrator
 
-from reachcli import losses
+from reachcli.method import losses
 
 
 def analytic_di(t, x, big_t=1.0):

@@ -5,8 +5,8 @@ import torch
 from conftest import ROOT
 from toy_systems import Pendulum
 
-from reachcli.model import ModelConfig, ValueNetwork
-from reachcli.valuefn import NetworkValueFunction
+from reachcli.method.model import ModelConfig, ValueNetwork
+from reachcli.method.valuefn import NetworkValueFunction
 from systems import Drone2D
 
 
@@ -126,7 +126,7 @@ def _quadrotor_net(width=48, dtype=torch.float32):
 
 
 def test_written_out_backward_passes_gradcheck():
-    from reachcli.model import _omega, _sine_params, _SineInputGrad, sine_mlp
+    from reachcli.method.model import _omega, _sine_params, _SineInputGrad, sine_mlp
 
     for layers in (0, 2):
         torch.manual_seed(layers)
@@ -158,8 +158,8 @@ def test_inference_paths_equal_the_reference():
 def test_network_safe_control_and_rollout_costs_equal_the_reference_path():
     """The network value function's chunked, autograd-free policy gives the reference's (autograd's gradient
     through the base class's Eq. 6) controls and short-rollout costs, float32 as verification runs it."""
-    from reachcli.rollout import policy_rollout, rollout_costs
-    from reachcli.valuefn import ValueFunction
+    from reachcli.method.rollout import policy_rollout, rollout_costs
+    from reachcli.method.valuefn import ValueFunction
 
     class Reference(ValueFunction):
         def __init__(self, model):
@@ -195,9 +195,9 @@ def test_compiled_policy_step_equals_the_eager_one(monkeypatch):
     """Big rollouts compile the network's policy step (chunk by chunk, the last one padded): at the settings
     users run (the quadrotor's cpu network, the default chunk, verify's dt and integrator) the eager step's states
     within float rounding; small ones stay eager; REACH_NO_COMPILE=1 turns it off."""
-    from reachcli import valuefn
     from reachcli.config import load_config
-    from reachcli.rollout import policy_rollout, policy_step
+    from reachcli.method import valuefn
+    from reachcli.method.rollout import policy_rollout, policy_step
 
     cfg = load_config(ROOT / "pipelines" / "quadrotor.yaml", "cpu")
     dt, method = cfg.verify.dt, cfg.verify.integrator

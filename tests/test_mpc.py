@@ -10,8 +10,8 @@ from toy_systems import DoubleIntegrator, drone2d_exact, replay_controls
 
 from reachcli.config import MPCConfig, load_config
 from reachcli.errors import ReachError
-from reachcli.labels import mpc
-from reachcli.rollout import step
+from reachcli.method.labels import mpc
+from reachcli.method.rollout import step
 from systems import Drone2D
 from systems.quadrotor import Quadrotor
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from reachcli import groundtruth as gt
 from reachcli.config import GroundTruthConfig
-from reachcli.valuefn import GridValueFunction, locate
+from reachcli.method import groundtruth as gt
+from reachcli.method.valuefn import GridValueFunction, locate
 from systems import get_system
 
 

@@ -11,7 +11,7 @@ import torch
 from matplotlib.contour import ContourSet
 from matplotlib.patches import Circle
 
-from reachcli import plots
+from reachcli.run import plots
 from systems import get_system
 
 DUBINS_RA = "examples.dubins_reach_avoid:DubinsReachAvoid"
@@ -145,11 +145,11 @@ def test_the_air3d_case_plots_the_psi_0_and_pi_2_slices_like_deepreach(tmp_path,
     for the trained model)."""
     from conftest import ROOT
 
-    from reachcli.artifacts import system_attrs, write_groundtruth
-    from reachcli.case import read_case
     from reachcli.config import load_config
-    from reachcli.graph import plot_fix
-    from reachcli.stages import evaluate
+    from reachcli.run.artifacts import system_attrs, write_groundtruth
+    from reachcli.run.case import read_case
+    from reachcli.run.graph import plot_fix
+    from reachcli.run.stages import evaluate
 
     path = ROOT / "pipelines" / "air3d.yaml"
     case, cfg = read_case(path), load_config(path, "smoke")

@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from reachcli.rollout import step
+from reachcli.method.rollout import step
 from systems import get_system
 from systems.quadrotor import body_z
 

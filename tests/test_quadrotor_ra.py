@@ -10,7 +10,7 @@ import torch
 from toy_systems import replay_controls
 
 from reachcli.config import MPCConfig
-from reachcli.labels import mpc
+from reachcli.method.labels import mpc
 from systems import Quadrotor, get_system
 
 ARM, R = 0.17, 0.5

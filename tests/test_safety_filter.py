@@ -12,10 +12,10 @@ from toy_systems import DoubleIntegrator, drone2d_exact
 
 from reachcli.config import MPCConfig
 from reachcli.errors import ReachError
-from reachcli.pursuit import PurePursuit
-from reachcli.safety_filter import MPCFilter, SafetyFilter, project
-from reachcli.stages import filter as stage
-from reachcli.valuefn import ValueFunction
+from reachcli.method.pursuit import PurePursuit
+from reachcli.method.safety_filter import MPCFilter, SafetyFilter, project
+from reachcli.method.valuefn import ValueFunction
+from reachcli.run.stages import filter as stage
 from systems import Drone2D
 from systems.base import ControlAffineSystem, System
 
@@ -306,7 +306,7 @@ def test_pure_pursuit_slows_for_curvature():
 # ---- the stage -----------------------------------------------------------------------------------------
 def write_exact_checkpoint(path):
     """WallRacer's exact value on a grid, as a ground-truth file (a value function the stage can load)."""
-    from reachcli.artifacts import system_attrs, write_groundtruth
+    from reachcli.run.artifacts import system_attrs, write_groundtruth
 
     s = WallRacer()
     axes = [np.linspace(-1.0, 2.0, 61), np.linspace(-2.0, 2.0, 81)]
@@ -319,8 +319,8 @@ def write_exact_checkpoint(path):
 
 
 def test_the_stage_writes_a_strict_json_report_and_a_plot(tmp_path):
-    from reachcli.artifacts import write_json
     from reachcli.config import load_config
+    from reachcli.run.artifacts import write_json
 
     ck = write_exact_checkpoint(tmp_path / "v.h5")
     write_json(tmp_path / "verify.json", {"verified_set": "level", "delta": 0.25, "method": "scenario",
@@ -351,7 +351,7 @@ def test_the_stage_writes_a_strict_json_report_and_a_plot(tmp_path):
         assert c["violations"]["T"] <= c["violations"]["episode"]
     assert on_disk["filters"]["blend"]["certified"]["violations"]["episode"] == 0
     assert on_disk["filters"]["mpc"]["certified"] is None
-    from reachcli.report import format_filter
+    from reachcli.run.report import format_filter
 
     blend_row = next(r for r in format_filter(report).splitlines() if r.split()[0] == "blend")
     eps = on_disk["filters"]["blend"]["certified"]["epsilon_T"]
@@ -362,8 +362,8 @@ def test_the_stage_writes_a_strict_json_report_and_a_plot(tmp_path):
 
 
 def test_the_stage_refuses_in_one_line(tmp_path):
-    from reachcli.artifacts import write_json
     from reachcli.config import load_config
+    from reachcli.run.artifacts import write_json
 
     cfg = load_config(None, None, [], system="toy_systems:DoubleIntegrator")
     with pytest.raises(ReachError, match="no nominal controller"):
@@ -384,7 +384,7 @@ FAILED = {"verified_set": "level", "delta": 0.25, "method": "scenario", "system"
 
 
 def test_the_level_is_the_verified_delta_plus_the_margin():
-    from reachcli.certificate import certificate
+    from reachcli.method.certificate import certificate
 
     held = certificate({**FAILED, "guarantee_holds": True, "recheck": None})
     assert stage.filter_level(held, None, 0.05) == (pytest.approx(0.3), "verified")
@@ -397,8 +397,8 @@ def test_the_level_is_the_verified_delta_plus_the_margin():
 def test_the_stage_starts_in_the_learned_set_without_a_usable_verified_one(tmp_path, report):
     """A failed guarantee, an empty set and a set too small for the episodes: the filter starts its episodes in
     the learned set, says why in filter.json, keeps V above the learned level, and exits normally."""
-    from reachcli.artifacts import write_json
     from reachcli.config import load_config
+    from reachcli.run.artifacts import write_json
 
     ck = write_exact_checkpoint(tmp_path / "v.h5")
     planted = {"failed": FAILED,
@@ -445,7 +445,7 @@ def test_the_lookahead_scores_by_the_dynamic_programming_principle():
     """J = min(min_k l(x_k), V(x_h, t + h)), recomputed here step by step with the exact value: each candidate held,
     except the safe control's row, which follows the value's policy (held too with ``policy=False``). At T = 1 s,
     V(x_h, t + h) and V(x_h, t) differ where the car is fast (x2 < -0.65)."""
-    from reachcli.rollout import step
+    from reachcli.method.rollout import step
 
     class Steering(ExactDI):  # a safe control that changes along the way, so following and holding differ
         def safe_control(self, t, x):

@@ -16,10 +16,11 @@ import pytest
 import torch
 from conftest import PIPELINE, ROOT
 
-from reachcli import graph, slurm, stages, train
-from reachcli.case import CaseSpec, all_cases, find_config, read_case
 from reachcli.config import load_config
 from reachcli.errors import ArgumentError, ReachError
+from reachcli.method import train
+from reachcli.run import graph, slurm, stages
+from reachcli.run.case import CaseSpec, all_cases, find_config, read_case
 
 BIG_T = 1.2  # drone2d's horizon
 
@@ -325,7 +326,7 @@ def test_several_gpus_run_training_and_verify_as_torchrun_ranks(tmp_path):
 def test_the_training_plot_joins_the_curriculum_segments(tmp_path):
     """A curriculum run as segments logs each to its own file, its steps going on; the plot's axis puts them after
     pretrain in one run of steps, and the finetune after the last segment."""
-    from reachcli.plots import training_series
+    from reachcli.run.plots import training_series
 
     def log(name, phase, steps):
         (tmp_path / name).write_text("".join(json.dumps({"phase": phase, "step": s, "data": 1.0, "pde": 1.0,

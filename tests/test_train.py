@@ -13,13 +13,14 @@ import pytest
 import torch
 from conftest import PIPELINE, ROOT
 
-from reachcli import stages, train
-from reachcli.artifacts import stamped, write_labels
-from reachcli.checkpoint import TrainState, load_checkpoint
 from reachcli.config import load_config
 from reachcli.errors import ReachError
-from reachcli.labels import policy
-from reachcli.model import build_model
+from reachcli.method import train
+from reachcli.method.labels import policy
+from reachcli.method.model import build_model
+from reachcli.run import stages
+from reachcli.run.artifacts import stamped, write_labels
+from reachcli.run.checkpoint import TrainState, load_checkpoint
 
 
 def smoke(*sets):
@@ -138,7 +139,7 @@ def test_nan_stops_the_stage_and_keeps_the_last_good_checkpoint(tmp_path, labels
 
 
 def test_finetune_and_checkpoint_as_value_function(tmp_path, labels):
-    from reachcli.load import load_value_function
+    from reachcli.run.load import load_value_function
 
     cfg = smoke()
     pre = stages.pretrain(cfg, labels, tmp_path / "pre.pt")
@@ -157,8 +158,8 @@ def test_finetune_and_checkpoint_as_value_function(tmp_path, labels):
 
 
 def test_finetune_rollouts_can_start_near_the_boundary(tmp_path, labels):
-    from reachcli.artifacts import read_labels
-    from reachcli.load import load_value_function
+    from reachcli.run.artifacts import read_labels
+    from reachcli.run.load import load_value_function
 
     pre = stages.pretrain(smoke("pretrain.steps=5"), labels, tmp_path / "pre.pt")
     vf = load_value_function(pre)
@@ -187,8 +188,8 @@ def test_finetune_rollouts_can_start_near_the_boundary(tmp_path, labels):
 def test_finetune_relabels_from_the_current_policy(tmp_path, labels):
     """Every relabel_every steps new policy labels replace the old: one label set per block, each drawn
     from the network of that step (so the rollouts differ), the checkpoint naming the last one."""
-    from reachcli.artifacts import read_labels
-    from reachcli.load import load_value_function
+    from reachcli.run.artifacts import read_labels
+    from reachcli.run.load import load_value_function
 
     cfg = smoke("finetune.relabel_every=8")  # 20 steps: label sets at steps 0, 8 and 16
     pre = stages.pretrain(cfg, labels, tmp_path / "pre.pt")
@@ -211,8 +212,8 @@ def test_finetune_relabels_from_the_current_policy(tmp_path, labels):
 def test_finetune_keeps_a_pool_of_its_false_positives(tmp_path, labels):
     """finetune.failure_fraction: at each relabel the labels unsafe where the network says safe join a
     pool kept over relabels, and that share of every data batch is drawn from it."""
-    from reachcli.artifacts import read_labels
-    from reachcli.load import load_value_function
+    from reachcli.run.artifacts import read_labels
+    from reachcli.run.load import load_value_function
 
     pre = stages.pretrain(smoke("pretrain.steps=5"), labels, tmp_path / "pre.pt")
     cfg = smoke("finetune.relabel_every=8", "finetune.failure_fraction=0.25", "finetune.num_states=200")
@@ -309,8 +310,8 @@ class _Recorder:
 def test_auto_micro_batches_give_the_one_batch_step(monkeypatch, labels):
     """micro_batches = auto (the default) cuts a step's points into pieces of at most AUTO_ELEMENTS activations:
     the same losses, lambda and gradients as one batch, within float rounding; an explicit count still wins."""
-    from reachcli import model as model_mod
-    from reachcli.artifacts import read_labels
+    from reachcli.method import model as model_mod
+    from reachcli.run.artifacts import read_labels
 
     assert smoke().train.micro_batches == "auto"
     assert model_mod.micro_batches("auto", 65000, 512) == 16 and model_mod.micro_batches("auto", 8000, 128) == 1

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from reachcli import groundtruth as gt
-from reachcli import verify as ver
 from reachcli.config import GroundTruthConfig, VerifyConfig
-from reachcli.rollout import rollout_costs
-from reachcli.valuefn import GridValueFunction, ValueFunction
+from reachcli.method import groundtruth as gt
+from reachcli.method import verify as ver
+from reachcli.method.rollout import rollout_costs
+from reachcli.method.valuefn import GridValueFunction, ValueFunction
 from systems import Drone2D
 
 
@@ -151,10 +151,10 @@ def test_ground_truth_against_itself(truth):
 
 
 def test_verify_stage_and_plots(tmp_path, smoke_case):
-    from reachcli import stages
     from reachcli.config import load_config
-    from reachcli.load import load_value_function
-    from reachcli.plots import plot_slice, plot_training
+    from reachcli.run import stages
+    from reachcli.run.load import load_value_function
+    from reachcli.run.plots import plot_slice, plot_training
 
     cfg = load_config(__import__("conftest").PIPELINE, "smoke")
     drone = smoke_case("drone2d")  # the shared smoke pipeline's pretrain checkpoint and grid truth, verified here
@@ -217,9 +217,9 @@ def test_a_fully_verified_box_is_the_whole_box(tmp_path):
     was reported as an empty set with delta null)."""
     from toy_systems import FarWall
 
-    from reachcli import stages
-    from reachcli.artifacts import system_attrs, write_groundtruth
     from reachcli.config import load_config
+    from reachcli.run import stages
+    from reachcli.run.artifacts import system_attrs, write_groundtruth
 
     s = FarWall()
     res = ver.scenario(s, Boundary(s), small(start="box"), torch.Generator().manual_seed(0), "cpu", log=lambda m: None)
@@ -298,7 +298,7 @@ def test_a_step_that_does_not_divide_the_horizon_is_refused(key):
     """T = 1.2: dt 0.007 is 171.4 steps; the rollouts would cover [0, 1.197] or [0, 1.204] instead of [0, T]."""
     from reachcli.config import load_config
     from reachcli.errors import ReachError
-    from reachcli.stages import build_system
+    from reachcli.run.stages import build_system
 
     cfg = load_config(__import__("conftest").PIPELINE, "smoke", [f"{key}=0.007"])
     with pytest.raises(ReachError, match=rf"config key '{key}' = 0.007 does not divide the horizon T = 1.2"):
@@ -308,8 +308,8 @@ def test_a_step_that_does_not_divide_the_horizon_is_refused(key):
 
 def test_plot_rollouts_use_the_verify_step_and_integrator(tmp_path, monkeypatch, smoke_case):
     """The plotted closed loop is verify's: verify.dt and verify.integrator (it was a fixed dt 0.01 and RK4)."""
-    from reachcli import plots, stages
     from reachcli.config import load_config
+    from reachcli.run import plots, stages
 
     cfg = load_config(__import__("conftest").PIPELINE, "smoke", ["verify.dt=0.024", "verify.integrator=euler",
                                                                   "pretrain.steps=2"])

@@ -185,7 +185,7 @@ def replay_controls(system, x0, controls, dt: float, method: str) -> tuple[torch
     """Re-integrate stored controls ``[M, H, m]`` (NaN past each row's horizon) from ``x0 [M, n]`` with the system's
     dynamics, each control clamped at its state as the MPC does: the states ``[M, H+1, n]`` (NaN past the horizon)
     and their cost ``min_k l(x_k)`` over each row's own horizon."""
-    from reachcli.rollout import step
+    from reachcli.method.rollout import step
 
     x = torch.as_tensor(x0)
     u_all = torch.as_tensor(controls).to(x.dtype)

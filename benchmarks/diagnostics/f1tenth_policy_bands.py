@@ -24,11 +24,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from runs import open_run  # noqa: E402
 
 from reachcli import rng  # noqa: E402
-from reachcli.labels import mpc  # noqa: E402
-from reachcli.load import load_value_function  # noqa: E402
-from reachcli.rollout import clip_to_box, policy_rollout, step  # noqa: E402
-from reachcli.safety_filter import SafetyFilter, value_and_gradient  # noqa: E402
-from reachcli.stages.filter import evaluate_filters, start_states  # noqa: E402
+from reachcli.method.labels import mpc  # noqa: E402
+from reachcli.method.rollout import clip_to_box, policy_rollout, step  # noqa: E402
+from reachcli.method.safety_filter import SafetyFilter, value_and_gradient  # noqa: E402
+from reachcli.run.load import load_value_function  # noqa: E402
+from reachcli.run.stages.filter import evaluate_filters, start_states  # noqa: E402
 
 BANDS = ((0.5, 2.0), (2.0, 4.0), (4.0, 6.0), (6.0, 8.0))
 

@@ -14,12 +14,12 @@ import argparse
 import torch
 from runs import error_stats, open_run
 
-from reachcli import train
-from reachcli.artifacts import read_labels
-from reachcli.checkpoint import TrainState, load_checkpoint
-from reachcli.load import load_value_function
-from reachcli.model import build_model
-from reachcli.valuefn import NetworkValueFunction
+from reachcli.method import train
+from reachcli.method.model import build_model
+from reachcli.method.valuefn import NetworkValueFunction
+from reachcli.run.artifacts import read_labels
+from reachcli.run.checkpoint import TrainState, load_checkpoint
+from reachcli.run.load import load_value_function
 
 
 def main() -> None:

@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from reachcli import stages
-from reachcli.artifacts import read_labels
 from reachcli.config import load_config
-from reachcli.load import load_value_function
-from reachcli.rollout import rollout_costs
+from reachcli.method.rollout import rollout_costs
+from reachcli.run import stages
+from reachcli.run.artifacts import read_labels
+from reachcli.run.load import load_value_function
 
 ROOT = Path(__file__).resolve().parents[2]
 CASE = ROOT / "artifacts" / "quadrotor" / "cpu"

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import torch
 
-from reachcli import stages
 from reachcli.config import Config, load_config
-from reachcli.rollout import rollout_costs
+from reachcli.method.rollout import rollout_costs
+from reachcli.run import stages
 from systems.base import System
 
 ROOT = Path(__file__).resolve().parents[2]

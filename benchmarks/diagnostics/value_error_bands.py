@@ -16,8 +16,8 @@ import argparse
 import torch
 from runs import error_stats, open_run
 
-from reachcli.artifacts import read_labels
-from reachcli.load import load_value_function
+from reachcli.run.artifacts import read_labels
+from reachcli.run.load import load_value_function
 
 BANDS = [(-1.5, -0.5), (-0.5, -0.2), (-0.2, -0.05), (-0.05, 0.05), (0.05, 0.2), (0.2, 0.5), (0.5, 2.0),
          (2.0, float("inf"))]

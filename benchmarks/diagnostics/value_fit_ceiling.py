@@ -16,8 +16,8 @@ import time
 import torch
 from runs import error_stats, open_run
 
-from reachcli.load import load_value_function
-from reachcli.model import ValueNetwork
+from reachcli.method.model import ValueNetwork
+from reachcli.run.load import load_value_function
 
 
 def main() -> None:

@@ -13,8 +13,8 @@ import time
 
 from runs import deep_state_parser, deep_violators, open_run
 
-from reachcli.load import load_value_function
-from reachcli.rollout import rollout_costs
+from reachcli.method.rollout import rollout_costs
+from reachcli.run.load import load_value_function
 
 OTHERS = [("rk4", 0.005), ("rk4", 0.0025), ("euler", 0.005), ("euler", 0.0025), ("rk4", 0.02)]
 

@@ -15,9 +15,9 @@ from __future__ import annotations
 import torch
 from runs import deep_state_parser, deep_violators, open_run
 
-from reachcli.labels import mpc
-from reachcli.load import load_value_function
-from reachcli.rollout import policy_step, rollout_costs
+from reachcli.method.labels import mpc
+from reachcli.method.rollout import policy_step, rollout_costs
+from reachcli.run.load import load_value_function
 
 
 class ZeroedGradient:
