@@ -24,32 +24,32 @@ profiles:
   paper:
     ground_truth:
       grid: [241, 241, 96]  # dx = dy = 0.025 (a GPU's size)
-  cpu:                      # a 2-core CPU, the whole chain (issue 33's target: 15 min)
+  cpu:                      # a 2-core CPU, the whole chain (issue 33's target: 15 min; benchmarks/LOG.md, "Air3D's faster profile")
     ground_truth:
       grid: [121, 121, 48]
     mpc:
-      num_states: 2000
+      num_states: 1000
       batch_size: 1000
       iterations: 10
       integrator: rk4
       refine_opponent: sampled  # the learned d* costs a network gradient per sample and step: 14+ min a refinement
     model:
-      width: 128
+      width: 64
     train:
-      pde_points: 5000
+      pde_points: 3000
       data_points: 1000
       lr: 5.0e-5
     pretrain:
-      steps: 1500
+      steps: 1000
     curriculum:
-      steps: 4000
+      steps: 6000
       refine_every: 0.5
     finetune:
       steps: 1000
       lr: 1.0e-5
       num_states: 1000
     verify:
-      dt: 0.01
+      dt: 0.02
       integrator: rk4
   smoke:                    # seconds: for tests
     mpc: {num_states: 40, batch_size: 20, samples: 16, iterations: 3}
