@@ -476,14 +476,47 @@ def test_the_lookahead_scores_by_the_dynamic_programming_principle():
             torch.testing.assert_close(j[k], torch.minimum(low, vf.value(end, xs)))
 
 
-def test_the_lookahead_keeps_the_double_integrator_off_its_wall():
+def test_the_lookahead_replaces_a_failing_nominal_by_the_closest_candidate_that_clears_the_level():
+    """Where the nominal's J falls below the level, ``closest`` (the default) applies the candidate nearest to the
+    nominal among those with J >= level (``best``: the highest J): recomputed here from the candidates and their
+    scores. Rows where the nominal clears keep it; where none clears, both take the best."""
+    s = WallRacer(horizon=1.0)
+    vf = ExactDI(s)
+    x1 = torch.linspace(0.05, 1.5, 40, dtype=torch.float64)
+    x = torch.stack([x1, -torch.linspace(0.2, 1.6, 40, dtype=torch.float64).flip(0)], -1)
+    t = torch.zeros(40, dtype=torch.float64)
+    u0 = -torch.ones(40, 1, dtype=torch.float64)
+    out = {}
+    for select in ("closest", "best"):
+        f = SafetyFilter(vf, s, kind="lookahead", threshold=0.1, steps=10, samples=12, dt=0.03, method="rk4",
+                         generator=torch.Generator().manual_seed(1), select=select)
+        u = f.control(t, x, u0)
+        f.generator = torch.Generator().manual_seed(1)  # the same perturbations again
+        cand = f.candidates(t, x, x, u0)
+        j = f.scores(t, x, cand)
+        clear = j >= 0.1
+        dist = torch.where(clear, (cand - u0).abs().squeeze(-1), math.inf)
+        pick = torch.where(clear.any(0), dist.argmin(0), j.argmax(0)) if select == "closest" else j.argmax(0)
+        want = torch.where(clear[0].unsqueeze(-1), u0, cand[pick, torch.arange(40)])
+        torch.testing.assert_close(u, want, rtol=0, atol=0)
+        out[select] = u
+    failing = ~(j[0] >= 0.1) & (j >= 0.1).any(0)
+    assert int(failing.sum()) >= 5 and bool((~(j[0] >= 0.1) == ~clear[0]).all())
+    gap = (out["best"] - u0).abs() - (out["closest"] - u0).abs()
+    assert bool((gap[failing] >= 0).all()) and float(gap[failing].max()) > 0.3  # closest corrects less
+    with pytest.raises(ValueError, match="lookahead selection"):
+        SafetyFilter(vf, s, kind="lookahead", select="nearest")
+
+
+@pytest.mark.parametrize("select", ["closest", "best"])
+def test_the_lookahead_keeps_the_double_integrator_off_its_wall(select):
     """From V(x, 0) > 0.2, the nominal (u = -1) hits the wall within 5 s; the lookahead, reading only V's level at
     the end of 0.1 s, never does, keeps the nominal where it clears the level, and intervenes only where the
     control changed."""
     s, vf, x0 = wall_starts()
     res = stage.evaluate_filters(s, vf, s.nominal_controller(), x0, ("lookahead",), 0.01, 600, threshold=0.1,
                                  method="rk4", generator=torch.Generator().manual_seed(0),
-                                 lookahead={"steps": 10, "samples": 8})
+                                 lookahead={"steps": 10, "samples": 8, "select": select})
     ep = res["lookahead"]
     assert not bool(ep.collided.any()) and bool((ep.path[..., 0] > 0).all())
     assert bool((ep.driven == 600).all())

@@ -14,9 +14,11 @@ verified closed loop does, :func:`reachcli.method.rollout.policy_step`), the dyn
 * ``lookahead``: a short sampled search that reads V's level, not its slope. From each state, ``samples``
   controls held for ``steps`` steps of ``dt`` (the nominal, the learned safe control, and perturbations of each)
   are rolled out with the true dynamics and scored by the dynamic programming principle,
-  ``J = min(min_{k <= h} l(x_k), V(x_h, t))``; the nominal is kept where its own ``J >= threshold``, else the
-  first control of the best-scoring candidate. V at the end state is read at the same ``t`` (a full horizon
-  again, so that the kept level carries over from step to step, not a horizon shrinking by h dt).
+  ``J = min(min_{k <= h} l(x_k), V(x_h, t + h))`` (with an exact value, J of the best sequence is V(x, t)); the
+  nominal is kept where its own ``J >= threshold``, else (``select="closest"``, the default) the first control of
+  the candidate closest to the nominal among those that clear the level, the least restrictive correction as
+  ``blend``'s projection is, or of the best-scoring one where none clears it (``select="best"``: always the
+  best-scoring one, which brakes a car more than it must).
 * :class:`MPCFilter` (``mpc``): ``switch`` with V replaced by the online sampling MPC's estimate (Alg. 1).
 
 A game (a system with a disturbance) is filtered against the worst disturbance each filter can know of:
@@ -40,6 +42,7 @@ from reachcli.method.valuefn import value_and_gradient
 from systems.base import ControlAffineSystem, System
 
 KINDS = ("none", "switch", "blend", "lookahead")
+SELECT = ("closest", "best")  # the lookahead's choice where the nominal fails its level
 
 
 def half_space(system: System, x: torch.Tensor, p: torch.Tensor, level: torch.Tensor,
@@ -105,13 +108,15 @@ class SafetyFilter:
     def __init__(self, value_function, system: System, gamma: float = 1.0, kind: str = "blend",
                  threshold: float = 0.0, *, steps: int = 10, samples: int = 32, dt: float = 0.01,
                  noise: float = 0.3, method: str = "rk4", generator: torch.Generator | None = None,
-                 policy: bool = True, lattice: bool = True) -> None:
+                 policy: bool = True, lattice: bool = True, select: str = "closest") -> None:
         if kind not in KINDS:
             raise ValueError(f"unknown safety filter {kind!r} (expected one of {KINDS})")
         if system.mode != "avoid":
             raise ValueError(f"system {system.name}: a safety filter needs an avoid problem, not {system.mode!r}")
         if not (math.isfinite(gamma) and gamma >= 0) or not math.isfinite(threshold):
             raise ValueError(f"the filter needs gamma >= 0 and a finite threshold, got {gamma}, {threshold}")
+        if select not in SELECT:
+            raise ValueError(f"unknown lookahead selection {select!r} (expected one of {SELECT})")
         if not (steps >= 1 and samples >= 2 and dt > 0 and noise >= 0):
             raise ValueError(f"the lookahead needs steps >= 1, samples >= 2, dt > 0 and noise >= 0, got {steps}, "
                              f"{samples}, {dt}, {noise}")
@@ -121,6 +126,7 @@ class SafetyFilter:
         self.generator = generator
         self.policy = bool(policy)  # the safe control's row follows the value's policy (else it is held too)
         self.lattice = bool(lattice)  # the box's {low, centre, high}^m among the candidates
+        self.select = select  # which candidate replaces a nominal that fails: closest clearing the level, or best
         self.last_intervened: torch.Tensor | None = None
         self.last_value: torch.Tensor | None = None
 
@@ -216,7 +222,13 @@ class SafetyFilter:
         cand = self.candidates(t, x, xc, u0)
         j = self.scores(t, x, cand)
         keep = j[0] >= self.threshold
-        best = cand[j.argmax(0), torch.arange(x.shape[0], device=x.device)]
+        pick = j.argmax(0)
+        if self.select == "closest":  # the nearest to the nominal in half-widths of the box, among those that clear
+            lo, hi = self.system.control_box(x)
+            clear = j >= self.threshold
+            dist = (((cand - u0) / (0.5 * (hi - lo)).clamp_min(1e-12)) ** 2).sum(-1)
+            pick = torch.where(clear.any(0), torch.where(clear, dist, math.inf).argmin(0), pick)
+        best = cand[pick, torch.arange(x.shape[0], device=x.device)]
         u = torch.where(keep.unsqueeze(-1), u0, best)
         self.last_value = j[0].to(x.dtype)  # the nominal's score
         self.last_intervened = (u != u0).any(-1)
