@@ -30,10 +30,11 @@ finetune:
   steps: 10000
 filter:
   margin: 0.1             # the filters keep V above the verified delta (or 0) + this: 0 grazes the walls in discrete time
-  # the lookahead, measured against its alternatives on the cpu value (benchmarks/LOG.md, "the F1TENTH filter"):
-  # 0.5 s of held controls (16: the nominal, the safe control, the box's 9 corners / edges / centre, 5 perturbations)
-  # integrated by Euler at 0.1 s inside the filter (the car itself: RK4 at filter.dt)
-  lookahead_steps: 5
+  # the lookahead, measured against its alternatives on the cpu values (benchmarks/LOG.md, "the F1TENTH filter",
+  # "the lookahead's selection"): 1 s of held controls (16: the nominal, the safe control, the box's 9 corners /
+  # edges / centre, 5 perturbations) integrated by Euler at 0.1 s inside the filter (the car itself: RK4 at
+  # filter.dt); a failing nominal is replaced by the closest candidate that clears the level (the default select)
+  lookahead_steps: 10
   lookahead_dt: 0.1
   lookahead_integrator: euler
   lookahead_samples: 16
