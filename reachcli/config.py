@@ -246,6 +246,7 @@ class FilterConfig:
     lookahead_lattice: bool = True  # the control box's {low, centre, high}^m among the candidates (where they fit)
     # where the nominal fails: the candidate closest to it that clears the level (least restrictive), or the best
     lookahead_select: Literal["closest", "best"] = "closest"
+    lookahead_hysteresis: Annotated[float, Range(ge=0)] = 0.02  # closest: a replacement clears level + this (V's units)
     model: Literal["finetune", "curriculum"] = "finetune"  # the pipeline's checkpoint the filter reads by default
     certify_samples: Annotated[int, Range(ge=0)] = 2000  # closed loops from the start set per certified filter; 0: off
     certify: list[Literal["none", "switch", "blend", "lookahead", "mpc"]] = field(

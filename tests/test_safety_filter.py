@@ -487,25 +487,28 @@ def test_the_lookahead_replaces_a_failing_nominal_by_the_closest_candidate_that_
     t = torch.zeros(40, dtype=torch.float64)
     u0 = -torch.ones(40, 1, dtype=torch.float64)
     out = {}
-    for select in ("closest", "best"):
+    for select, hyst in (("closest", 0.0), ("closest", 0.15), ("best", 0.0)):
         f = SafetyFilter(vf, s, kind="lookahead", threshold=0.1, steps=10, samples=12, dt=0.03, method="rk4",
-                         generator=torch.Generator().manual_seed(1), select=select)
+                         generator=torch.Generator().manual_seed(1), select=select, hysteresis=hyst)
         u = f.control(t, x, u0)
         f.generator = torch.Generator().manual_seed(1)  # the same perturbations again
         cand = f.candidates(t, x, x, u0)
         j = f.scores(t, x, cand)
-        clear = j >= 0.1
+        clear = j >= 0.1 + hyst
         dist = torch.where(clear, (cand - u0).abs().squeeze(-1), math.inf)
         pick = torch.where(clear.any(0), dist.argmin(0), j.argmax(0)) if select == "closest" else j.argmax(0)
-        want = torch.where(clear[0].unsqueeze(-1), u0, cand[pick, torch.arange(40)])
+        want = torch.where((j[0] >= 0.1).unsqueeze(-1), u0, cand[pick, torch.arange(40)])
         torch.testing.assert_close(u, want, rtol=0, atol=0)
-        out[select] = u
-    failing = ~(j[0] >= 0.1) & (j >= 0.1).any(0)
-    assert int(failing.sum()) >= 5 and bool((~(j[0] >= 0.1) == ~clear[0]).all())
-    gap = (out["best"] - u0).abs() - (out["closest"] - u0).abs()
-    assert bool((gap[failing] >= 0).all()) and float(gap[failing].max()) > 0.3  # closest corrects less
+        out[select, hyst] = u
+    failing = ~(j[0] >= 0.1) & (j >= 0.25).any(0)
+    assert int(failing.sum()) >= 5
+    loose, tight, best = ((out[k] - u0).abs() for k in (("closest", 0.0), ("closest", 0.15), ("best", 0.0)))
+    assert bool((loose[failing] <= tight[failing]).all() & (tight[failing] <= best[failing]).all())
+    assert float((best - loose)[failing].max()) > 0.3  # closest corrects less than best, the hysteresis in between
     with pytest.raises(ValueError, match="lookahead selection"):
         SafetyFilter(vf, s, kind="lookahead", select="nearest")
+    with pytest.raises(ValueError, match="hysteresis"):
+        SafetyFilter(vf, s, kind="lookahead", hysteresis=-0.1)
 
 
 @pytest.mark.parametrize("select", ["closest", "best"])

@@ -16,9 +16,11 @@ verified closed loop does, :func:`reachcli.method.rollout.policy_step`), the dyn
   are rolled out with the true dynamics and scored by the dynamic programming principle,
   ``J = min(min_{k <= h} l(x_k), V(x_h, t + h))`` (with an exact value, J of the best sequence is V(x, t)); the
   nominal is kept where its own ``J >= threshold``, else (``select="closest"``, the default) the first control of
-  the candidate closest to the nominal among those that clear the level, the least restrictive correction as
-  ``blend``'s projection is, or of the best-scoring one where none clears it (``select="best"``: always the
-  best-scoring one, which brakes a car more than it must).
+  the candidate closest to the nominal among those that clear the level by ``hysteresis`` (the least restrictive
+  correction, as ``blend``'s projection is), or of the best-scoring one where none does (``select="best"``: always
+  the best-scoring one, which brakes a car more than it must). The hysteresis pushes a corrected state back inside
+  the level rather than onto it: a horizon-T value read step after step is no invariant set, and a loop that rides
+  the level loses a little of it each step (drone2d's exact value: one of 16 climbs through its ceiling at 0).
 * :class:`MPCFilter` (``mpc``): ``switch`` with V replaced by the online sampling MPC's estimate (Alg. 1).
 
 A game (a system with a disturbance) is filtered against the worst disturbance each filter can know of:
@@ -108,13 +110,16 @@ class SafetyFilter:
     def __init__(self, value_function, system: System, gamma: float = 1.0, kind: str = "blend",
                  threshold: float = 0.0, *, steps: int = 10, samples: int = 32, dt: float = 0.01,
                  noise: float = 0.3, method: str = "rk4", generator: torch.Generator | None = None,
-                 policy: bool = True, lattice: bool = True, select: str = "closest") -> None:
+                 policy: bool = True, lattice: bool = True, select: str = "closest",
+                 hysteresis: float = 0.02) -> None:
         if kind not in KINDS:
             raise ValueError(f"unknown safety filter {kind!r} (expected one of {KINDS})")
         if system.mode != "avoid":
             raise ValueError(f"system {system.name}: a safety filter needs an avoid problem, not {system.mode!r}")
         if not (math.isfinite(gamma) and gamma >= 0) or not math.isfinite(threshold):
             raise ValueError(f"the filter needs gamma >= 0 and a finite threshold, got {gamma}, {threshold}")
+        if not (math.isfinite(hysteresis) and hysteresis >= 0):
+            raise ValueError(f"the lookahead's hysteresis must be finite and >= 0, got {hysteresis}")
         if select not in SELECT:
             raise ValueError(f"unknown lookahead selection {select!r} (expected one of {SELECT})")
         if not (steps >= 1 and samples >= 2 and dt > 0 and noise >= 0):
@@ -127,6 +132,7 @@ class SafetyFilter:
         self.policy = bool(policy)  # the safe control's row follows the value's policy (else it is held too)
         self.lattice = bool(lattice)  # the box's {low, centre, high}^m among the candidates
         self.select = select  # which candidate replaces a nominal that fails: closest clearing the level, or best
+        self.hysteresis = float(hysteresis)  # how far above the level a replacement must score (closest)
         self.last_intervened: torch.Tensor | None = None
         self.last_value: torch.Tensor | None = None
 
@@ -225,7 +231,7 @@ class SafetyFilter:
         pick = j.argmax(0)
         if self.select == "closest":  # the nearest to the nominal in half-widths of the box, among those that clear
             lo, hi = self.system.control_box(x)
-            clear = j >= self.threshold
+            clear = j >= self.threshold + self.hysteresis
             dist = (((cand - u0) / (0.5 * (hi - lo)).clamp_min(1e-12)) ** 2).sum(-1)
             pick = torch.where(clear.any(0), torch.where(clear, dist, math.inf).argmin(0), pick)
         best = cand[pick, torch.arange(x.shape[0], device=x.device)]

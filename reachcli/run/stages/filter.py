@@ -58,7 +58,8 @@ def make_filter(name: str, system: System, vf, gamma: float = 1.0, threshold: fl
                 mpc_iterations: int = MPC_ITERATIONS, dt: float | None = None, lookahead: dict | None = None):
     """A filter by name: a :class:`SafetyFilter` kind, or ``mpc`` (needs ``mpc_cfg`` and ``generator``; ``dt``,
     the time between its calls, advances its warm start). ``lookahead``: the lookahead's ``steps``, ``samples``,
-    ``noise``, ``method``, ``policy``, ``lattice``, ``select`` and ``dt`` (None or absent: the filter's ``dt``)."""
+    ``noise``, ``method``, ``policy``, ``lattice``, ``select``, ``hysteresis`` and ``dt`` (None or absent: the
+    filter's ``dt``)."""
     if name == "mpc":
         if mpc_cfg is None or generator is None:
             raise ValueError("the mpc filter needs an MPC config and a generator")
@@ -342,7 +343,8 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
             fc = config.filter
             look = {"steps": fc.lookahead_steps, "samples": fc.lookahead_samples, "noise": fc.lookahead_noise,
                     "method": fc.lookahead_integrator or method, "dt": fc.lookahead_dt, "policy": fc.lookahead_policy,
-                    "lattice": fc.lookahead_lattice, "select": fc.lookahead_select}
+                    "lattice": fc.lookahead_lattice, "select": fc.lookahead_select,
+                    "hysteresis": fc.lookahead_hysteresis}
             game = system.disturbance_dim > 0
             go = rng.generator(device, rng.stream_seed(config.seed, 4002)) if game else None
             opponent = episode_opponent(fc.opponent, system, vf, episodes, steps, dt, go)
