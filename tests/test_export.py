@@ -251,3 +251,23 @@ def test_program_carries_the_certificate_of_its_verify_report(exported, tmp_path
     with pytest.raises(ReachError, match="a verify report of 'quadrotor'"):
         export_program(ck, tmp_path / "q.pt2", verify_json=tmp_path / "other.json")
     assert load_program(exported("drone2d")[1])[1]["certificate"] is None  # exported without a report
+
+
+def test_a_reach_avoid_program_clips_v_to_its_bounds_as_the_value_function_does(exported):
+    """A reach-avoid network's V lies in [-g, max(l, -g)] where it is read (verify, the filter, the export): the
+    program gives the value function's clipped V, not the raw network's, and the clip binds on some states."""
+    from reachcli.method.valuefn import network_value_and_gradient
+
+    ck, program = exported("quadrotor_ra")
+    prog, meta = load_program(program)
+    assert meta["mode"] == "reach_avoid"
+    vf = load_value_function(ck)
+    t, x = inputs("quadrotor_ra", 2000, seed=3)
+    v, dvdx = prog(t, x)
+    assert_float32_close(v, vf.value(t, x))
+    assert_float32_close(dvdx, vf.gradient(t, x))
+    raw, _ = network_value_and_gradient(vf.model, t, x)
+    s = vf.system
+    low, high = -s.obstacle(x), torch.maximum(s.boundary(x), -s.obstacle(x))
+    assert bool(((v >= low - 1e-6) & (v <= high + 1e-6)).all())
+    assert int(((raw < low) | (raw > high)).sum()) > 20  # where the untrained network leaves the bounds

@@ -35,6 +35,17 @@ def network_value_and_gradient(model, t: torch.Tensor, x: torch.Tensor) -> tuple
     return v, g
 
 
+def bounded_value(system, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """A reach-avoid value lies in [-g(x), max(l(x), -g(x))] (the obstacle's term holds from t on; tau = t ends
+    the game at once), with or without a disturbance: a network's value clipped to that interval, which holds the
+    true value, so the clip never moves V away from it. Other modes: V as it is. The gradient (the policy) stays
+    the network's. The value function and the exported program both read V through this."""
+    if system.mode != "reach_avoid":
+        return v
+    low = -system.obstacle(x).to(v.dtype)
+    return torch.minimum(torch.maximum(v, low), torch.maximum(system.boundary(x).to(v.dtype), low))
+
+
 def value_and_gradient(vf, t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """V ``[B]`` and grad_x V ``[B, n]`` of any value function (one that has only ``value`` and ``gradient``
     too); a network gives both from one pass."""
@@ -180,14 +191,7 @@ class NetworkValueFunction(ValueFunction):
         return torch.cat(outs)
 
     def _bounded(self, x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """A reach-avoid value lies in [-g(x), max(l(x), -g(x))] (the obstacle's term holds from t on; tau = t ends
-        the game at once), with or without a disturbance: the network's value clipped to that interval, which holds
-        the true value, so the clip never moves V away from it. Other modes: V as it is. The gradient (the policy)
-        stays the network's."""
-        if self.system.mode != "reach_avoid":
-            return v
-        low = -self.system.obstacle(x).to(v.dtype)
-        return torch.minimum(torch.maximum(v, low), torch.maximum(self.system.boundary(x).to(v.dtype), low))
+        return bounded_value(self.system, x, v)
 
     def value(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():

@@ -46,7 +46,7 @@ from torch.fx.experimental.proxy_tensor import make_fx
 
 from reachcli import __version__
 from reachcli.errors import ArgumentError, ReachError
-from reachcli.method.valuefn import network_value_and_gradient
+from reachcli.method.valuefn import bounded_value, network_value_and_gradient
 from reachcli.run import files
 from reachcli.run.checkpoint import load_checkpoint, network
 
@@ -75,7 +75,8 @@ def export_program(checkpoint: str | Path, out: str | Path, example_batch: int =
     t, x = _examples(system, example_batch)
 
     def value_and_gradient(t: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return network_value_and_gradient(model, t, x)  # the program: valuefn's rule for a network
+        v, g = network_value_and_gradient(model, t, x)  # the program: valuefn's rule for a network
+        return bounded_value(system, x, v), g  # a reach-avoid value clipped to its bounds, as verify read it
 
     try:  # the system's tensors (an SDF grid) are real, not fake: they become the program's constants
         graph = make_fx(value_and_gradient, tracing_mode="symbolic", _allow_non_fake_inputs=True)(t, x)
