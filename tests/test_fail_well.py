@@ -274,7 +274,7 @@ def test_a_second_run_on_the_same_output_stops_in_one_line_and_leaves_the_first_
 
 def test_a_killed_holder_frees_its_output_and_one_process_may_nest(tmp_path):
     out = tmp_path / "a.h5"
-    code = ("import os, signal, sys; from reachcli import files\n"
+    code = ("import os, signal, sys; from reachcli.run import files\n"
             "with files.exclusive_scope():\n    files.prepare(sys.argv[1]); os.kill(os.getpid(), signal.SIGKILL)")
     r = subprocess.run([sys.executable, "-c", code, str(out)], env=env(), cwd=ROOT)
     assert r.returncode == -signal.SIGKILL and files.lock_path(out).exists()  # the file stays, its lock does not
@@ -284,7 +284,7 @@ def test_a_killed_holder_frees_its_output_and_one_process_may_nest(tmp_path):
         with files.exclusive_scope():
             files.prepare(out)  # the same process again (a stage inside a stage): no conflict with itself
         assert files.lock_path(out).exists()  # the inner scope did not take it, so it does not free it
-        code = ("import sys; from reachcli import files, errors\n"
+        code = ("import sys; from reachcli import errors; from reachcli.run import files\n"
                 "try:\n    with files.exclusive_scope(): files.prepare(sys.argv[1])\n"
                 "except errors.ReachError as e: print(e)")
         r = subprocess.run([sys.executable, "-c", code, str(out)], env=env(), cwd=ROOT, capture_output=True,
