@@ -44,5 +44,7 @@ class Dubins3D(ControlAffineSystem):
     def boundary(self, x: torch.Tensor) -> torch.Tensor:
         return torch.linalg.vector_norm(x[..., :2], dim=-1) - self.radius
 
-    def obstacles_2d(self, xdim: str, ydim: str) -> list[tuple[float, float, float]]:
-        return [(0.0, 0.0, self.radius)] if {xdim, ydim} == {"x", "y"} else []
+
+def obstacle_disc(system: Dubins3D, xdim: str, ydim: str) -> list[tuple[float, float, float]]:
+    """The disc on an x-y plot: dubins3d.yaml's case.plot.obstacles."""
+    return [(0.0, 0.0, system.radius)] if {xdim, ydim} == {"x", "y"} else []

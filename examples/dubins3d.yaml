@@ -3,7 +3,7 @@
 #   make dubins3d        or   reach gen-mpc --config examples/dubins3d.yaml --profile cpu   (and the other stages)
 system: examples.dubins3d:Dubins3D
 case:                     # how it is run and shown: its plot (reachcli/run/case.py)
-  plot: {x: x, y: y, slices: [all], rollouts: 12}
+  plot: {x: x, y: y, slices: [all], rollouts: 12, obstacles: examples.dubins3d:obstacle_disc}
 
 mpc:
   noise_std: [1.0]        # the reference's Dubins3D

@@ -53,5 +53,7 @@ class DubinsReachAvoid(ControlAffineSystem):
     def obstacle(self, x: torch.Tensor) -> torch.Tensor:
         return torch.linalg.vector_norm(x[..., :2], dim=-1) - self.obstacle_radius
 
-    def obstacles_2d(self, xdim: str, ydim: str) -> list[tuple[float, float, float]]:
-        return [(0.0, 0.0, self.obstacle_radius)] if {xdim, ydim} == {"x", "y"} else []
+
+def obstacle_disc(system: DubinsReachAvoid, xdim: str, ydim: str) -> list[tuple[float, float, float]]:
+    """The obstacle on an x-y plot: dubins_reach_avoid.yaml's case.plot.obstacles."""
+    return [(0.0, 0.0, system.obstacle_radius)] if {xdim, ydim} == {"x", "y"} else []

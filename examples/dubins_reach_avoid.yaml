@@ -6,7 +6,7 @@
 # refuses it in one line: it keeps a system out of a failure set, and a liveness filter is not built (issue 33).
 system: examples.dubins_reach_avoid:DubinsReachAvoid
 case:                     # how it is run and shown (reachcli/run/case.py)
-  plot: {x: x, y: y, slices: [all]}
+  plot: {x: x, y: y, slices: [all], obstacles: examples.dubins_reach_avoid:obstacle_disc}
 
 ground_truth:
   # x, y, theta; at speed 1 every trajectory from the box stays within [-2.5, 2.5]^2 for T = 1.5, theta periodic

@@ -5,7 +5,8 @@
 # verify.disturbance_samples sampled ones; the safety filter's episodes play filter.opponent (issue 33).
 system: air3d
 case:                     # how it is run and shown (reachcli/run/case.py)
-  plot: {x: x, y: y, slices: [all]}
+  plot: {x: x, y: y, slices: [all], obstacles: systems.air3d:capture_disc}
+  filter: {nominal: systems.air3d:straight_ahead}  # for `reach filter`; the pipeline does not run it
 
 ground_truth:
   # x, y, psi. The turn terms (u y, -u x) rotate (x, y) without changing its norm, so d||(x, y)||/dt is the

@@ -3,6 +3,7 @@
 system: drone2d
 case:                     # how the case is run and shown (reachcli/run/case.py): not part of the config's digest
   plot: {x: z, y: vz, fix: {K: 12}, labels: true}
+  filter: {nominal: systems.drone2d:full_thrust}  # for `reach filter`; the pipeline does not run it
   paper:                  # the paper's Table II (recovered volume %, the CBF's learned volume) and Table III
     compare:
       vanilla: "0.00 (MSE 7.81), 0.05 h"

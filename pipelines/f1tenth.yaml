@@ -4,8 +4,11 @@
 # What differs from the defaults; top level: the reference run (spec 5.3: about 5 h on an RTX 4090).
 system: f1tenth
 case:                     # how the case is run and shown (reachcli/run/case.py): not part of the config's digest
-  plot: {x: x, y: y, slices: [all], rollouts: 12}
-  filter: true            # the pipeline ends with `reach filter`: the learned value as a safety filter
+  plot: {x: x, y: y, slices: [all], rollouts: 12, background: systems.f1tenth:track_map}
+  filter:                 # the learned value as a safety filter (reach filter)
+    nominal: systems.f1tenth:pure_pursuit        # (system) -> controller (t, x) -> u
+    start_states: systems.f1tenth:racing_poses   # (system, n, generator, device) -> [n, 7]
+    pipeline: true        # the pipeline ends with `reach filter`
   paper:
     compare: {vanilla: "0.00, 2.0 h", distillation: "0.00, 4.5 h", neural_cbf: "167.14 learned, 20 h",
               proposed: "76.08, 5.0 h"}

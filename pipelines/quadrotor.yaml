@@ -3,7 +3,7 @@
 # 3 h on an RTX 4090). There is no grid ground truth in 13 dimensions.
 system: quadrotor
 case:                     # how the case is run and shown (reachcli/run/case.py): not part of the config's digest
-  plot: {x: px, y: py, slices: [all], rollouts: 16}
+  plot: {x: px, y: py, slices: [all], rollouts: 16, obstacles: systems.quadrotor:cylinder}
   paper:
     compare: {vanilla: "71.26, 1.6 h", distillation: "42.99, 2.5 h", neural_cbf: "51.70 learned, 6.0 h",
               proposed: "93.69, 3.0 h"}

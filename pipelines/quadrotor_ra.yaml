@@ -6,7 +6,7 @@
 system: quadrotor_ra
 case:                     # how the case is run and shown (reachcli/run/case.py): not part of the config's digest
   truth: none
-  plot: {x: px, y: py, slices: [all], rollouts: 16}
+  plot: {x: px, y: py, slices: [all], rollouts: 16, obstacles: systems.quadrotor_ra:cylinders}
 
 mpc:
   num_states: 200000      # 20 batches of 10,000 (the reference's num_MPC_batches x MPC_batch_size)

@@ -19,7 +19,7 @@ REGISTRY: dict[str, type[System]] = {c.name: c for c in (Drone2D, F1Tenth, Quadr
 
 __all__ = [
     "REGISTRY", "Air3D", "ControlAffineSystem", "Drone2D", "F1Tenth", "PubSub", "PubSubPair", "Quadrotor",
-    "QuadrotorReachAvoid", "System", "get_system", "system_class",
+    "QuadrotorReachAvoid", "System", "get_system", "import_here", "system_class",
 ]
 
 
@@ -35,17 +35,22 @@ def system_class(spec: str) -> type[System]:
         known = ", ".join(sorted(REGISTRY))
         raise ValueError(f"unknown system {spec!r} (known: {known}; or give package.module:ClassName)")
     module_name, _, attr = spec.partition(":")
-    cwd = os.getcwd()
-    if cwd not in sys.path:
-        sys.path.insert(0, cwd)
     try:
-        module = importlib.import_module(module_name)
+        module = import_here(module_name)
     except ImportError as e:
         raise ValueError(f"system {spec!r}: cannot import module {module_name!r} ({e})") from e
     cls = getattr(module, attr, None)
     if not (isinstance(cls, type) and issubclass(cls, System)):
         raise ValueError(f"system {spec!r}: {attr!r} in {module_name!r} is not a System subclass")
     return cls
+
+
+def import_here(module_name: str):
+    """A module by name, looked for in the current folder first (as ``python -m`` does)."""
+    cwd = os.getcwd()
+    if cwd not in sys.path:
+        sys.path.insert(0, cwd)
+    return importlib.import_module(module_name)
 
 
 def get_system(spec: str, params: dict | None = None) -> System:

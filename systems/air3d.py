@@ -56,10 +56,14 @@ class Air3D(ControlAffineSystem):
     def boundary(self, x: torch.Tensor) -> torch.Tensor:
         return torch.linalg.vector_norm(x[..., :2], dim=-1) - self.radius
 
-    def obstacles_2d(self, xdim: str, ydim: str) -> list[tuple[float, float, float]]:
-        return [(0.0, 0.0, self.radius)] if {xdim, ydim} == {"x", "y"} else []
 
-    def nominal_controller(self):
-        """The evader flying straight ahead (u = 0): the safety filter's test controller, which a pursuer that
-        turns after it (the episodes' opponent) catches from much of the safe set."""
-        return lambda t, x: torch.zeros((x.shape[0], 1), dtype=x.dtype, device=x.device)
+# ---- how pipelines/air3d.yaml's case: section draws and drives it ---------------------------------------------
+def capture_disc(system: Air3D, xdim: str, ydim: str) -> list[tuple[float, float, float]]:
+    """case.plot.obstacles: the capture disc on an x-y slice."""
+    return [(0.0, 0.0, system.radius)] if {xdim, ydim} == {"x", "y"} else []
+
+
+def straight_ahead(system: Air3D):
+    """case.filter.nominal: the evader flying straight ahead (u = 0), the safety filter's test controller, which a
+    pursuer that turns after it (the episodes' opponent) catches from much of the safe set."""
+    return lambda t, x: torch.zeros((x.shape[0], 1), dtype=x.dtype, device=x.device)

@@ -30,7 +30,9 @@ def _plain(value):
 
 
 class System:
-    """Base class of every system: names, boxes, horizon and batched dynamics."""
+    """Base class of every system: names, boxes, horizon and batched dynamics. What a case drives and draws beside
+    them (a nominal controller, filter start states, a plot's map and circles) are functions of the system's module
+    that its YAML's ``case:`` section names (reachcli/run/case.py)."""
 
     name: ClassVar[str] = "system"
     state_names: tuple[str, ...] = ()
@@ -238,23 +240,6 @@ class System:
     # ---- optional hooks (defaults: none) ----------------------------------------------------
     def decomposition(self) -> dict | None:
         """``{subsystem, pairs, combine}`` when V splits into 2-D pair problems (exact ground truth), else None."""
-        return None
-
-    def obstacles_2d(self, xdim: str, ydim: str) -> list[tuple[float, float, float]]:
-        """Circles (centre x, centre y, radius) to draw on a plot over these two states (a plot fills the target,
-        the obstacle and the failure set from l and g itself, and leaves out a circle that is one of them)."""
-        return []
-
-    def background_2d(self, xdim: str, ydim: str):
-        """``(image [H, W], extent (left, right, bottom, top))`` to draw under a plot over these two states (a map)."""
-        return None
-
-    def filter_start_states(self, n: int, generator: torch.Generator | None, device=None) -> torch.Tensor:
-        """Candidate start states of the safety-filter episodes (uniform in the box of interest by default)."""
-        return self.sample_states(n, generator, device=device, verify=True)
-
-    def nominal_controller(self):
-        """A controller ``(t, x) -> u`` for the safety-filter evaluation (one that needs filtering), or None."""
         return None
 
     def unit(self, state: str) -> str:

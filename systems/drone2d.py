@@ -57,11 +57,6 @@ class Drone2D(ControlAffineSystem):
     def boundary(self, x: torch.Tensor) -> torch.Tensor:
         return 1.5 - (x[..., 0] - 1.5).abs()
 
-    def nominal_controller(self):
-        """Full thrust up: the safety filter's test controller (it climbs into the ceiling, or, with K < g,
-        decelerates too slowly to hover and falls to the ground)."""
-        return lambda t, x: torch.full((x.shape[0], 1), self.u_max, dtype=x.dtype, device=x.device)
-
     def mpc_nominal_control(self, x: torch.Tensor) -> torch.Tensor:
         """The reference's hover thrust at K = k_max for every state, or hover at the state's own K."""
         if self.nominal == "reference":
@@ -99,3 +94,10 @@ class Drone2D(ControlAffineSystem):
                 zmin = torch.where(on, lo_t, zmin)
                 zmax = torch.where(on, hi_t, zmax)
         return torch.minimum(zmin, 3.0 - zmax)
+
+
+# ---- how pipelines/drone2d.yaml's case: section drives it ------------------------------------------------------
+def full_thrust(system: Drone2D):
+    """case.filter.nominal: full thrust up, the safety filter's test controller (it climbs into the ceiling, or,
+    with K < g, decelerates too slowly to hover and falls to the ground)."""
+    return lambda t, x: torch.full((x.shape[0], 1), system.u_max, dtype=x.dtype, device=x.device)

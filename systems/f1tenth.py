@@ -191,33 +191,37 @@ class F1Tenth(ControlAffineSystem):
         """The reference's eps_var = bound^2 used as a variance: the std is the full bound."""
         return [self.steer_rate_max, self.a_max]
 
-    # ---- hooks: plots and the safety filter -----------------------------------------------------------
-    def background_2d(self, xdim: str = "x", ydim: str = "y"):
-        """The track's map under an x-y plot: ``(image, extent)``."""
-        return self.track.image() if (xdim, ydim) == ("x", "y") else None
 
-    def nominal_controller(self):
-        """Pure pursuit on the centreline at an aggressive speed profile (the standard F1TENTH racer): it
-        takes corners at twice the lateral acceleration the tyres hold (mu g), so it crashes. A map without a
-        centreline CSV drives the line midway between its walls, counter-clockwise."""
-        from reachcli.method.pursuit import PurePursuit
+# ---- how pipelines/f1tenth.yaml's case: section draws and drives it ----------------------------------------------
+def track_map(system: F1Tenth, xdim: str, ydim: str):
+    """case.plot.background: the track's map under an x-y plot, ``(image, extent)``."""
+    return system.track.image() if (xdim, ydim) == ("x", "y") else None
 
-        return PurePursuit(self.track.derive_centreline(), self.lf + self.lr, lookahead=1.5, speed=9.0,
-                           lateral_accel=2.0 * self.mu * self.gravity, lookahead_time=0.15,
-                           max_steer=self.steer_max)
 
-    def filter_start_states(self, n: int, generator: torch.Generator | None, device=None) -> torch.Tensor:
-        """Racing poses: on the centreline (up to 0.5 m off it), heading along the lap, at 2-6 m/s."""
-        c = torch.as_tensor(self.track.derive_centreline(), dtype=torch.float32, device=device)
-        i = torch.randint(0, c.shape[0], (n,), generator=generator, device=device)
-        ahead = c[(i + 1) % c.shape[0]] - c[i]
-        heading = torch.atan2(ahead[:, 1], ahead[:, 0])
-        r = torch.rand((n, 2), generator=generator, device=device)
-        normal = torch.stack([-torch.sin(heading), torch.cos(heading)], -1)
-        xy = c[i] + (r[:, :1] - 0.5) * normal
-        zero = torch.zeros(n, device=device)
-        x = torch.stack([xy[:, 0], xy[:, 1], zero, 2.0 + 4.0 * r[:, 1], heading, zero, zero], -1)
-        return self.wrap_state(x)
+def pure_pursuit(system: F1Tenth):
+    """case.filter.nominal: pure pursuit on the centreline at an aggressive speed profile (the standard F1TENTH
+    racer): it takes corners at twice the lateral acceleration the tyres hold (mu g), so it crashes. A map without a
+    centreline CSV drives the line midway between its walls, counter-clockwise."""
+    from reachcli.method.pursuit import PurePursuit
+
+    return PurePursuit(system.track.derive_centreline(), system.lf + system.lr, lookahead=1.5, speed=9.0,
+                       lateral_accel=2.0 * system.mu * system.gravity, lookahead_time=0.15,
+                       max_steer=system.steer_max)
+
+
+def racing_poses(system: F1Tenth, n: int, generator: torch.Generator | None, device=None) -> torch.Tensor:
+    """case.filter.start_states: racing poses, on the centreline (up to 0.5 m off it), heading along the lap, at
+    2-6 m/s."""
+    c = torch.as_tensor(system.track.derive_centreline(), dtype=torch.float32, device=device)
+    i = torch.randint(0, c.shape[0], (n,), generator=generator, device=device)
+    ahead = c[(i + 1) % c.shape[0]] - c[i]
+    heading = torch.atan2(ahead[:, 1], ahead[:, 0])
+    r = torch.rand((n, 2), generator=generator, device=device)
+    normal = torch.stack([-torch.sin(heading), torch.cos(heading)], -1)
+    xy = c[i] + (r[:, :1] - 0.5) * normal
+    zero = torch.zeros(n, device=device)
+    x = torch.stack([xy[:, 0], xy[:, 1], zero, 2.0 + 4.0 * r[:, 1], heading, zero, zero], -1)
+    return system.wrap_state(x)
 
 
 def map_float(values) -> list[float]:

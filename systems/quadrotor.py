@@ -211,9 +211,6 @@ class Quadrotor(ControlAffineSystem):
         rho, w = disc_extent_reference(p_xy, n, self.arm)
         return (rho - w).clamp_min(0.0) - self.collision_radius
 
-    def obstacles_2d(self, xdim: str, ydim: str) -> list[tuple[float, float, float]]:
-        return [(0.0, 0.0, self.collision_radius)] if {xdim, ydim} == {"px", "py"} else []
-
     # ---- MPC defaults ---------------------------------------------------------------------
     def mpc_nominal_control(self, x: torch.Tensor) -> torch.Tensor:
         """The reference's zero thrust (free fall), or hover: F = m |Gz| / C_T, which holds a level quadrotor."""
@@ -290,3 +287,9 @@ class Quadrotor(ControlAffineSystem):
             else:
                 dmin = torch.where((steps > h).unsqueeze(1), torch.minimum(dmin, d), dmin)
         return dmin.clamp_min_(0.0).sub_(big_r)
+
+
+# ---- how pipelines/quadrotor.yaml's case: section draws it -----------------------------------------------------
+def cylinder(system: Quadrotor, xdim: str, ydim: str) -> list[tuple[float, float, float]]:
+    """case.plot.obstacles: the cylinder on a px-py slice (inside the rotor disc's collision set, so drawn too)."""
+    return [(0.0, 0.0, system.collision_radius)] if {xdim, ydim} == {"px", "py"} else []

@@ -57,10 +57,13 @@ class QuadrotorReachAvoid(Quadrotor):
         d = [self.cylinder_distance(p - p.new_tensor(c), n) for c in self.cylinder_axes]
         return self.obstacle_weight * torch.stack(d, -1).min(-1).values
 
-    def obstacles_2d(self, xdim: str, ydim: str) -> list[tuple[float, float, float]]:
-        if {xdim, ydim} != {"px", "py"}:
-            return []
-        return [(c if xdim == "px" else c[::-1]) + (self.collision_radius,) for c in self.cylinder_axes]
-
     def mpc_fused_applies(self) -> bool:
         return False  # the fused rollout scores min l of the avoid problem, not the reach-avoid path cost
+
+
+# ---- how pipelines/quadrotor_ra.yaml's case: section draws it --------------------------------------------------
+def cylinders(system: QuadrotorReachAvoid, xdim: str, ydim: str) -> list[tuple[float, float, float]]:
+    """case.plot.obstacles: the two cylinders on a px-py slice (either way round)."""
+    if {xdim, ydim} != {"px", "py"}:
+        return []
+    return [(c if xdim == "px" else c[::-1]) + (system.collision_radius,) for c in system.cylinder_axes]

@@ -14,6 +14,7 @@ from reachcli.config import load_config
 from reachcli.errors import ReachError
 from reachcli.run import plots, stages
 from reachcli.run.artifacts import read_labels
+from reachcli.run.case import read_case
 from reachcli.run.load import load_value_function
 
 
@@ -44,8 +45,10 @@ def test_quadrotor_smoke_pipeline(tmp_path):
     assert bool((torch.as_tensor(labels.v) <= system.boundary(x).float() + 1e-5).all())  # avoid: V <= l
     assert set(report["slices"]) == {"fig4", "level-hover"} and "ground_truth" not in report
     vf = load_value_function(p["fin.pt"])
+    _, circles = read_case(ROOT / "pipelines" / "quadrotor.yaml").scenery(system, "px", "py")
+    assert circles == [(0.0, 0.0, system.collision_radius)]  # the cylinder its case draws
     out = plots.plot_slice(system, vf, tmp_path / "fig4.png", "px", "py", cfg.verify.slices["fig4"],
-                           report["delta"], rollouts=4)
+                           report["delta"], rollouts=4, obstacles=circles)
     assert out.stat().st_size > 10_000
 
 
@@ -137,11 +140,14 @@ def test_f1tenth_smoke_pipeline_and_its_safety_filter(tmp_path):
     assert float(system.boundary(torch.as_tensor(labels.x)).min()) >= -1.0  # MPC states near the track
     assert set(report["slices"]) == {"v8-east", "v8-north"}
     vf = load_value_function(p["fin.pt"])
-    out = plots.plot_slice(system, vf, tmp_path / "xy.png", "x", "y", cfg.verify.slices["v8-east"], rollouts=2)
+    case = read_case(ROOT / "pipelines" / "f1tenth.yaml")
+    background, _ = case.scenery(system, "x", "y")  # the track's map, from the case's plot.background
+    out = plots.plot_slice(system, vf, tmp_path / "xy.png", "x", "y", cfg.verify.slices["v8-east"], rollouts=2,
+                           background=background)
     assert out.stat().st_size > 10_000
     r = flt.run_filter(cfg, p["fin.pt"], tmp_path / "filter.json", episodes=3, filters=("none", "blend", "mpc"),
                        horizon_s=1.0, log=lambda m: None, latency_samples=5, verify_json=p["v.json"],
-                       margin=cfg.filter.margin)
+                       margin=cfg.filter.margin, case=case)
     rep = json.loads((tmp_path / "filter.json").read_text(), parse_constant=lambda c: 1 / 0)
     assert rep["episodes"] == 3 and set(rep["filters"]) == {"none", "blend", "mpc"} == set(r["filters"])
     # the smoke set is (nearly) empty or not verified: the filter starts in the learned set and says why

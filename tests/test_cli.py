@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from conftest import PIPELINE, ROOT
 
 from reachcli.run.artifacts import read_labels
@@ -167,6 +168,28 @@ def test_bad_label_sets(tmp_path, drone_labels):
     one_line_error(reach("bootstrap", *SMOKE, "--input", boot, "--out", out), "no trajectories")
     assert out.read_text() == "precious"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["b.h5", "boot.h5", "trunc.h5"]
+
+
+@pytest.mark.parametrize("command, section, key, fragment", [
+    ("run", {"filter": {"nominal": "systems.drone2d:no_such", "pipeline": True}}, "case.filter.nominal",
+     "systems.drone2d has no function 'no_such'"),
+    ("run", {"plot": {"background": "systems.nowhere:track_map"}}, "case.plot.background", "does not import"),
+    ("run", {"filter": {"pipeline": True}}, "case.filter.nominal", "is missing"),
+    ("filter", {"filter": {"start_states": "systems.f1tenth:racing_poses"}}, "case.filter.nominal",
+     "no nominal controller"),
+])
+def test_a_case_naming_a_missing_function_fails_in_one_line_before_any_work(tmp_path, command, section, key,
+                                                                              fragment):
+    """A case: section naming a function that does not import, or a filter with no nominal controller, is refused
+    in one line that names the file and the key, before any stage runs (no artifact folder)."""
+    data = yaml.safe_load(PIPELINE.read_text())
+    data["case"] = {**data["case"], **section}
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    here = {"PYTHONPATH": os.pathsep.join(map(str, (ROOT, Path(__file__).parent)))}  # run in tmp_path, this checkout
+    one_line_error(reach(command, "--config", path, "--profile", "smoke", cwd=tmp_path, env=here), str(path),
+                   f"'{key}'", fragment)
+    assert list(tmp_path.iterdir()) == [path]
 
 
 def test_the_ablation_command_reaches_its_stage(tmp_path):

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from test_safety_filter import ExactDI, WallRacer
+from test_safety_filter import WALL_CASE, ExactDI, WallRacer, into_the_wall
 
 from reachcli.errors import ReachError
 from reachcli.method.safety_filter import SafetyFilter
@@ -104,7 +104,7 @@ def test_the_filters_keep_the_windy_car_off_its_wall_against_either_opponent(kin
     of 0.02 s lowers V by up to 2 |x2| dt before the switch acts)."""
     s, vf, x0 = windy_starts()
     opponent = stage.episode_opponent(kind, s, vf, 8, 125, 0.02, torch.Generator().manual_seed(2))
-    res = stage.evaluate_filters(s, vf, s.nominal_controller(), x0, ("none", "switch", "blend", "lookahead"), 0.02,
+    res = stage.evaluate_filters(s, vf, into_the_wall(s), x0, ("none", "switch", "blend", "lookahead"), 0.02,
                                  125, threshold=0.2, method="rk4", opponent=opponent,
                                  generator=torch.Generator().manual_seed(0), lookahead={"steps": 5, "samples": 8})
     assert bool(res["none"].collided.all())
@@ -119,10 +119,10 @@ def test_a_filter_that_ignores_the_wind_crashes_in_it():
     s, vf, x0 = windy_starts(8, seed=4)
     opponent = stage.episode_opponent("learned", s, vf, 8, 125, 0.02)
     calm = SafetyFilter(ExactDI(WallRacer()), WallRacer(), 1.0, "blend", 0.1)
-    ep = stage.run_episodes(s, vf, s.nominal_controller(), calm, x0, 0.02, 125, "rk4", opponent=opponent)
+    ep = stage.run_episodes(s, vf, into_the_wall(s), calm, x0, 0.02, 125, "rk4", opponent=opponent)
     assert int(ep.collided.sum()) >= 2
     game = SafetyFilter(vf, s, 1.0, "blend", 0.1)
-    assert not bool(stage.run_episodes(s, vf, s.nominal_controller(), game, x0, 0.02, 125, "rk4",
+    assert not bool(stage.run_episodes(s, vf, into_the_wall(s), game, x0, 0.02, 125, "rk4",
                                        opponent=opponent).collided.any())
 
 
@@ -166,7 +166,7 @@ def test_the_stage_plays_the_configured_opponent_and_refuses_reach_avoid(tmp_pat
                           system="test_games_filter:WindyWall")
         out = tmp_path / kind / "filter.json"
         stage.run_filter(cfg, ck, out, episodes=4, filters=filters, horizon_s=1.0, dt=0.02, log=lambda m: None,
-                         threshold=0.2, latency_samples=2, mpc_iterations=1)
+                         threshold=0.2, latency_samples=2, mpc_iterations=1, case=WALL_CASE)
         r = json.loads(out.read_text())
         assert r["opponent"]["kind"] == kind and r["opponent"]["disturbance"] == ["d"]
         kept = r["filters"][filters[1]]

@@ -1,6 +1,6 @@
 """What a slice plot shows: the problem's sets from the system's own l and g (checked against closed-form discs on
-the slice grid), the mode's words in the legend and title, a system circle drawn once, and the Air3D case's two
-psi slices (DeepReach's x-y slices) at one scale."""
+the slice grid), the mode's words in the legend and title, a case's obstacle circle drawn once, and the Air3D case's
+two psi slices (DeepReach's x-y slices) at one scale."""
 
 import math
 
@@ -11,8 +11,10 @@ import torch
 from matplotlib.contour import ContourSet
 from matplotlib.patches import Circle
 
+from examples.dubins_reach_avoid import obstacle_disc
 from reachcli.run import plots
 from systems import get_system
+from systems.air3d import capture_disc
 
 DUBINS_RA = "examples.dubins_reach_avoid:DubinsReachAvoid"
 
@@ -68,9 +70,9 @@ def test_an_avoid_problems_failure_mask_is_l_below_zero():
 
 def test_the_filled_target_and_obstacle_are_drawn_on_their_discs():
     """The drawn regions (the filled contours' vertices) lie on the closed-form circles, within a grid spacing;
-    the system's obstacle circle is that same set, so it is not drawn a second time."""
+    the case's obstacle circle is that same set, so it is not drawn a second time."""
     s = get_system(DUBINS_RA)
-    fig, labels, title, ax = _figure(s, {"theta": 0.0})
+    fig, labels, title, ax = _figure(s, {"theta": 0.0}, obstacles=obstacle_disc(s, "x", "y"))
     try:
         filled = [c for c in ax.collections if isinstance(c, ContourSet) and c.filled]
         assert len(filled) == 2
@@ -113,7 +115,7 @@ def test_the_legend_and_title_say_what_the_set_is_in_each_mode():
 
 def test_a_game_says_the_disturbance_opposes_the_control_and_draws_its_collision_disc_once():
     s = get_system("air3d")
-    fig, labels, title, ax = _figure(s, {"psi": 0.0})
+    fig, labels, title, ax = _figure(s, {"psi": 0.0}, obstacles=capture_disc(s, "x", "y"))
     try:
         assert "game: d opposes u" in title and "avoid: safe set V > 0" in title
         assert "collision set (l < 0)" in labels and "obstacle" not in labels
@@ -124,14 +126,9 @@ def test_a_game_says_the_disturbance_opposes_the_control_and_draws_its_collision
 
 
 def test_a_system_circle_that_is_not_one_of_the_sets_is_drawn_too():
-    """A circle of obstacles_2d that differs from l < 0 (the quadrotor's cylinder inside its rotor-disc collision
-    set) is drawn as well, labelled "obstacle"."""
-
-    class SmallCircle(type(get_system("air3d"))):
-        def obstacles_2d(self, xdim, ydim):
-            return [(0.0, 0.0, 0.1)]
-
-    fig, labels, title, ax = _figure(SmallCircle(), {"psi": 0.0})
+    """A case's circle that differs from l < 0 (the quadrotor's cylinder inside its rotor-disc collision set) is
+    drawn as well, labelled "obstacle"."""
+    fig, labels, title, ax = _figure(get_system("air3d"), {"psi": 0.0}, obstacles=[(0.0, 0.0, 0.1)])
     try:
         assert [p.get_radius() for p in ax.patches if isinstance(p, Circle)] == [0.1]
         assert "obstacle" in labels and "collision set (l < 0)" in labels
@@ -170,7 +167,7 @@ def test_the_air3d_case_plots_the_psi_0_and_pi_2_slices_like_deepreach(tmp_path,
     monkeypatch.setattr(plots, "_save", record)
     monkeypatch.setattr(plots, "plot_training", lambda logs, out: out)
     p = case.plot
-    written = evaluate.plot(cfg, ck, tmp_path / "plots", p.x, p.y, plot_fix(case), p.slices)
+    written = evaluate.plot(cfg, ck, tmp_path / "plots", p.x, p.y, plot_fix(case), p.slices, case=case)
     assert [w.name for w in written[:2]] == ["slice_x_y_psi-0.png", "slice_x_y_psi-pi_2.png"]
     assert [w[0] for w in seen] == ["slice_x_y_psi-0.png", "slice_x_y_psi-pi_2.png"]
     for (_, title, aspect, xlim, ylim, labels), psi in zip(seen, ["psi = 0", "psi = 1.5708"], strict=True):

@@ -12,6 +12,7 @@ from toy_systems import replay_controls
 from reachcli.config import MPCConfig
 from reachcli.method.labels import mpc
 from systems import Quadrotor, get_system
+from systems.quadrotor_ra import cylinders
 
 ARM, R = 0.17, 0.5
 
@@ -53,8 +54,8 @@ def test_target_and_obstacle_at_hand_computed_states():
     tilted[0, 3:7] = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
     torch.testing.assert_close(s.obstacle(tilted), torch.tensor([0.3 * (0.6 - ARM - R), 0.3 * (0.6 - ARM / 2 - R)],
                                                                 dtype=torch.float64), atol=1e-12, rtol=0)
-    assert s.obstacles_2d("px", "py") == [(0.0, 0.75, R), (0.0, -0.75, R)]
-    assert s.obstacles_2d("py", "px") == [(0.75, 0.0, R), (-0.75, 0.0, R)] and s.obstacles_2d("px", "pz") == []
+    assert cylinders(s, "px", "py") == [(0.0, 0.75, R), (0.0, -0.75, R)]  # what its case's plots draw
+    assert cylinders(s, "py", "px") == [(0.75, 0.0, R), (-0.75, 0.0, R)] and cylinders(s, "px", "pz") == []
 
 
 def test_gradients_are_finite_at_the_target_centre_and_on_the_axes():

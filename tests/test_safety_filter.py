@@ -15,9 +15,11 @@ from reachcli.errors import ReachError
 from reachcli.method.pursuit import PurePursuit
 from reachcli.method.safety_filter import MPCFilter, SafetyFilter, project
 from reachcli.method.valuefn import ValueFunction
+from reachcli.run.case import CaseSpec, FilterSpec, PlotSpec
 from reachcli.run.stages import filter as stage
 from systems import Drone2D
 from systems.base import ControlAffineSystem, System
+from systems.drone2d import full_thrust
 
 
 # ---- systems and value functions of the tests ---------------------------------------------------
@@ -106,20 +108,28 @@ class ExactDI(ValueFunction):
 
 
 class WallRacer(DoubleIntegrator):
-    """The double integrator (T = 3 s, long enough to stop from any speed its episodes reach) with a nominal
-    controller that accelerates into the wall."""
+    """The double integrator (T = 3 s, long enough to stop from any speed its episodes reach), whose case's nominal
+    controller (:func:`into_the_wall`) accelerates into the wall."""
 
     name = "wall_racer"
 
     def __init__(self, mode: str = "avoid", horizon: float = 3.0) -> None:
         super().__init__(mode, horizon)
 
-    def nominal_controller(self):
-        return lambda t, x: -torch.ones((x.shape[0], 1), dtype=x.dtype)
 
-    def background_2d(self, xdim, ydim):
-        """The wall (x1 <= 0) as an image under the plot, row 0 at the bottom."""
-        return (np.linspace(-1, 2, 30)[None, :] <= 0).repeat(20, 0).astype(float), (-1.0, 2.0, -2.0, 2.0)
+def into_the_wall(system):
+    """The wall racer's nominal controller: u = -1."""
+    return lambda t, x: -torch.ones((x.shape[0], 1), dtype=x.dtype)
+
+
+def wall_image(system, xdim, ydim):
+    """The wall (x1 <= 0) as an image under the plot, row 0 at the bottom."""
+    return (np.linspace(-1, 2, 30)[None, :] <= 0).repeat(20, 0).astype(float), (-1.0, 2.0, -2.0, 2.0)
+
+
+# the wall racer's case, as its YAML's case: section would name it
+WALL_CASE = CaseSpec(plot=PlotSpec(background="test_safety_filter:wall_image"),
+                     filter=FilterSpec(nominal="test_safety_filter:into_the_wall"))
 
 
 def random_inputs(n=400, seed=0):
@@ -241,7 +251,7 @@ def test_exact_value_keeps_the_double_integrator_off_its_wall():
     margin: one RK4 step at dt = 0.01 lowers V by up to 2 |x2| dt (0.04 at |x2| = 2), so it switches at 0.1."""
     s, vf, x0 = wall_starts()
     assert bool((vf.value(torch.zeros(16), x0) > 0.2).all())
-    res = stage.evaluate_filters(s, vf, s.nominal_controller(), x0, ("none", "switch", "blend"), 0.01, 600,
+    res = stage.evaluate_filters(s, vf, into_the_wall(s), x0, ("none", "switch", "blend"), 0.01, 600,
                                  threshold=0.1, method="rk4")
     assert bool(res["none"].collided.all()) and int(res["none"].intervened.sum()) == 0
     for name in ("switch", "blend"):
@@ -260,12 +270,12 @@ def test_the_online_mpc_keeps_it_off_the_wall_too():
     s, vf, x0 = wall_starts(8, seed=1)
     cfg = MPCConfig(samples=64, dt=0.05)
     g = torch.Generator().manual_seed(0)
-    res = stage.evaluate_filters(s, vf, s.nominal_controller(), x0, ("mpc",), 0.01, 500, threshold=0.15,
+    res = stage.evaluate_filters(s, vf, into_the_wall(s), x0, ("mpc",), 0.01, 500, threshold=0.15,
                                  method="rk4", mpc_cfg=cfg, generator=g, mpc_iterations=2)
     assert not bool(res["mpc"].collided.any())
     assert 0.1 < float(res["mpc"].intervened.sum() / res["mpc"].driven.sum()) < 1.0
     filt = MPCFilter(s, cfg, g, 2, 0.15)
-    assert len(stage.latency(filt, s.nominal_controller(), x0[:5])) == 5
+    assert len(stage.latency(filt, into_the_wall(s), x0[:5])) == 5
 
 
 # ---- pure pursuit -----------------------------------------------------------------------------------------
@@ -329,7 +339,7 @@ def test_the_stage_writes_a_strict_json_report_and_a_plot(tmp_path):
                                    "filter.certify_samples=30"], system="test_safety_filter:WallRacer")
     out = tmp_path / "filter" / "filter.json"
     report = stage.run_filter(cfg, ck, out, episodes=4, horizon_s=2.0, dt=0.02, log=lambda m: None,
-                              verify_json=tmp_path / "verify.json", threshold=0.1, latency_samples=10)
+                              verify_json=tmp_path / "verify.json", threshold=0.1, latency_samples=10, case=WALL_CASE)
     on_disk = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"non-strict JSON: {c}"))
     assert on_disk == json.loads(json.dumps(report))
     for key in ("episodes", "horizon_s", "dt", "gamma", "threshold", "delta", "system", "model", "seed",
@@ -371,9 +381,10 @@ def test_the_stage_refuses_in_one_line(tmp_path):
     cfg = load_config(None, None, [], system="test_safety_filter:WallRacer")
     write_json(tmp_path / "verify.json", {"verified_set": "empty", "delta": None, "method": "scenario"})
     with pytest.raises(ReachError, match="missing.pt: no such checkpoint"):
-        stage.run_filter(cfg, tmp_path / "missing.pt", tmp_path / "f.json", verify_json=tmp_path / "verify.json")
+        stage.run_filter(cfg, tmp_path / "missing.pt", tmp_path / "f.json", verify_json=tmp_path / "verify.json",
+                         case=WALL_CASE)
     with pytest.raises(ReachError, match="filters"):
-        stage.run_filter(cfg, tmp_path / "missing.pt", tmp_path / "f.json", filters=("cbf",))
+        stage.run_filter(cfg, tmp_path / "missing.pt", tmp_path / "f.json", filters=("cbf",), case=WALL_CASE)
     assert not (tmp_path / "f.json").exists()
 
 
@@ -408,7 +419,8 @@ def test_the_stage_starts_in_the_learned_set_without_a_usable_verified_one(tmp_p
     cfg = load_config(None, None, ["filter.dt=0.05", "filter.margin=0.02"], system="test_safety_filter:WallRacer")
     said = []
     r = stage.run_filter(cfg, ck, tmp_path / "f.json", episodes=4, filters=("none", "switch"), horizon_s=1.0,
-                         log=said.append, verify_json=tmp_path / "verify.json", margin=0.02, latency_samples=2)
+                         log=said.append, verify_json=tmp_path / "verify.json", margin=0.02, latency_samples=2,
+                         case=WALL_CASE)
     assert r["start_set"] == "learned" and r["dt"] == 0.05  # the default step is filter.dt
     # a verified level stays the level kept, even where its set is too small to start in
     assert (r["level"], r["level_source"]) == ((pytest.approx(50.02), "verified") if report == "tiny" else
@@ -517,7 +529,7 @@ def test_the_lookahead_keeps_the_double_integrator_off_its_wall(select):
     the end of 0.1 s, never does, keeps the nominal where it clears the level, and intervenes only where the
     control changed."""
     s, vf, x0 = wall_starts()
-    res = stage.evaluate_filters(s, vf, s.nominal_controller(), x0, ("lookahead",), 0.01, 600, threshold=0.1,
+    res = stage.evaluate_filters(s, vf, into_the_wall(s), x0, ("lookahead",), 0.01, 600, threshold=0.1,
                                  method="rk4", generator=torch.Generator().manual_seed(0),
                                  lookahead={"steps": 10, "samples": 8, "select": select})
     ep = res["lookahead"]
@@ -540,7 +552,7 @@ def test_the_filtered_loop_is_certified_with_the_scenario_bound():
     for name in ("none", "switch", "blend", "lookahead"):
         filt = stage.make_filter(name, s, vf, 1.0, 0.1, generator=torch.Generator().manual_seed(0), dt=0.01,
                                  lookahead=look)
-        c = stage.certify(s, vf, s.nominal_controller(), filt, x0, 0.01, 600, 3.0, beta, "rk4")
+        c = stage.certify(s, vf, into_the_wall(s), filt, x0, 0.01, 600, 3.0, beta, "rk4")
         assert c["samples"] == 64 and c["beta"] == beta and c["horizon_T_s"] == pytest.approx(3.0)
         if name == "none":
             assert c["violations"] == {"T": int((hit_at <= 3.0).sum()), "episode": 64}
@@ -581,7 +593,7 @@ def test_the_filters_keep_drone2d_between_floor_and_ceiling_with_its_exact_value
     vf = ExactDrone2D(s)
     x0, kept, _ = stage.start_states(s, vf, 16, 0.2, torch.Generator().manual_seed(4), "cpu")
     assert kept == 16 and bool((vf.value(torch.zeros(16), x0) > 0.2).all())
-    nominal = s.nominal_controller()
+    nominal = full_thrust(s)
     look = {"steps": 10, "samples": 8}  # the defaults' h = 0.1 s at the filter's dt
     res = stage.evaluate_filters(s, vf, nominal, x0, ("none", "switch", "blend", "lookahead"), 0.01, 120,
                                  threshold=0.05, method="rk4", generator=torch.Generator().manual_seed(0),

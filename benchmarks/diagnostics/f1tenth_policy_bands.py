@@ -29,6 +29,7 @@ from reachcli.method.rollout import clip_to_box, policy_rollout, step  # noqa: E
 from reachcli.method.safety_filter import SafetyFilter, value_and_gradient  # noqa: E402
 from reachcli.run.load import load_value_function  # noqa: E402
 from reachcli.run.stages.filter import evaluate_filters, start_states  # noqa: E402
+from systems.f1tenth import pure_pursuit, racing_poses  # noqa: E402
 
 BANDS = ((0.5, 2.0), (2.0, 4.0), (4.0, 6.0), (6.0, 8.0))
 
@@ -47,7 +48,7 @@ def main() -> None:
     torch.set_num_threads(1)
     d, cfg, s = open_run(a.case, a.folder)
     g = torch.Generator().manual_seed(a.seed)
-    x = s.filter_start_states(a.states, g, "cpu")
+    x = racing_poses(s, a.states, g, "cpu")
     x[:, 3] = 0.5 + 7.5 * torch.rand(a.states, generator=g)
     h = int(round(s.horizon / cfg.mpc.dt))
     steps = torch.full((a.states,), h, dtype=torch.long)
@@ -71,9 +72,9 @@ def main() -> None:
         sweep(d, cfg, s, a.checkpoints)
     if a.filter_check <= 0 or vf is None:
         return
-    nominal, dt = s.nominal_controller(), cfg.verify.dt
+    nominal, dt = pure_pursuit(s), cfg.verify.dt
     f = SafetyFilter(vf, s, 1.0, "blend", cfg.filter.threshold)
-    xe = s.filter_start_states(1, g, "cpu")
+    xe = racing_poses(s, 1, g, "cpu")
     pred, real = [], []
     with torch.no_grad():
         for k in range(a.filter_check):
@@ -100,10 +101,10 @@ def sweep(d: Path, cfg, s, checkpoints: list[str]) -> None:
         vf = load_value_function(d / name, device=torch.device("cpu"))
         with torch.no_grad():
             x0 = start_states(s, vf, 30, 0.0, rng.generator(torch.device("cpu"), rng.stream_seed(cfg.seed, 4000)),
-                              "cpu")
+                              "cpu", draw=racing_poses)
             for thr in (0.1, 0.4):
                 for gamma in (1.0, 5.0):
-                    r = evaluate_filters(s, vf, s.nominal_controller(), x0, ["switch", "blend"], dt, n,
+                    r = evaluate_filters(s, vf, pure_pursuit(s), x0, ["switch", "blend"], dt, n,
                                          gamma=gamma, threshold=thr, method=cfg.verify.integrator)
                     cells = [f"{int(e.collided.sum())} / 30, {float(e.distance.mean()):.1f} m" for e in r.values()]
                     print(f"| {name} | {thr:g} | {gamma:g} | {cells[0]} | {cells[1]} |")

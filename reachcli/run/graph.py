@@ -11,7 +11,7 @@ from pathlib import Path
 
 from reachcli.config import Config
 from reachcli.errors import ReachError
-from reachcli.run.case import CaseSpec
+from reachcli.run.case import NEED_NOMINAL, CaseSpec
 
 SYSTEM = ("system", "system_params")
 TRAINING = ("pretrain", "curriculum", "finetune")
@@ -201,10 +201,11 @@ def _run_plot(c: StageCall) -> None:
     evaluate.plot(c.config, c.inputs["checkpoint"], c.out.parent, a.get("x") or p.x, a.get("y") or p.y,
                   {**plot_fix(c.case), **(a.get("fix") or {})}, a.get("slices") or p.slices or None,
                   c.inputs.get("verify"), c.inputs.get("ground_truth"), c.inputs.get("labels"),
-                  p.rollouts if a.get("rollouts") is None else a["rollouts"], a.get("time") or 0.0)
+                  p.rollouts if a.get("rollouts") is None else a["rollouts"], a.get("time") or 0.0, case=c.case)
 
 
 def _filter_reads(cfg: Config, case: CaseSpec) -> dict[str, str]:
+    case.function("filter.nominal", need=NEED_NOMINAL)  # a walk to the filter refuses a case without one, first
     model = cfg.filter.model  # finetune: with the pipeline's verify report, which is of that checkpoint
     return {"checkpoint": model, **({"verify": "verify"} if model == model_stage(cfg) else {})}
 
@@ -216,7 +217,7 @@ def _run_filter(c: StageCall) -> None:
     fc = c.config.filter
     r = run_filter(c.config, c.inputs["checkpoint"], c.out, fc.episodes, fc.filters, fc.horizon, fc.dt, log=c.log,
                    verify_json=c.inputs.get("verify"), gamma=fc.gamma, threshold=fc.threshold, margin=fc.margin,
-                   latency_samples=fc.latency_samples)
+                   latency_samples=fc.latency_samples, case=c.case)
     c.show(format_filter(r))
 
 
@@ -267,7 +268,7 @@ PIPELINE = ("verify", "plot")
 
 def pipeline_targets(case: CaseSpec) -> tuple[str, ...]:
     """The stages a case's pipeline ends with."""
-    return PIPELINE + (("filter",) if case.filter else ())
+    return PIPELINE + (("filter",) if case.filter.pipeline else ())
 
 
 def output(stage: str) -> str:

@@ -4,12 +4,14 @@ training curves from the metrics logs. PNG files, readable axes, units and legen
 Every x-y slice also shows the problem's own sets, computed from the system's ``boundary`` (l) and
 ``obstacle`` (g) on the slice's states (:func:`set_functions`): the target {l < 0} (reach, reach_avoid),
 the obstacle {g < 0} (reach_avoid) and the failure set {l < 0} (avoid), so a user's system gets them
-without a hook."""
+without a hook. What a case draws beside them (a map under the slice, circles on it) is its ``case.plot``'s
+``background`` and ``obstacles`` (:meth:`reachcli.run.case.CaseSpec.scenery`), given here as arguments."""
 
 from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
@@ -26,6 +28,7 @@ from reachcli.method.rollout import policy_rollout  # noqa: E402
 from reachcli.run.files import atomic_buffer  # noqa: E402
 from systems.base import System  # noqa: E402
 
+Disc = tuple[float, float, float]  # centre x, centre y, radius on a slice's two axes
 # how each set of the problem is filled (under the contours of V) and outlined
 SET_STYLE = {
     "target": {"facecolor": "#9be39b", "edgecolor": "forestgreen", "hatch": None, "alpha": 0.6},
@@ -86,7 +89,7 @@ def set_label(name: str, collision: bool = False) -> str:
 
 
 def _same_disc(mask: np.ndarray, xs: np.ndarray, ys: np.ndarray, circle: tuple[float, float, float]) -> bool:
-    """Whether a circle of ``obstacles_2d`` is the set ``mask`` already shows: they differ at most on the grid cells
+    """Whether a circle of the case's obstacles is the set ``mask`` already shows: they differ at most on the grid cells
     within 1.5 spacings of the circle's edge."""
     cx, cy, r = circle
     X, Y = np.meshgrid(xs, ys, indexing="xy")
@@ -95,14 +98,13 @@ def _same_disc(mask: np.ndarray, xs: np.ndarray, ys: np.ndarray, circle: tuple[f
     return not ((mask ^ (dist < r)) & (np.abs(dist - r) > 1.5 * spacing)).any()
 
 
-def draw_sets(ax, system: System, xs: np.ndarray, ys: np.ndarray, states: torch.Tensor, xdim: str, ydim: str,
-              walls: bool = False) -> list:
-    """Fill and outline the problem's sets (:func:`set_functions`) on a slice; draw the circles of
-    ``system.obstacles_2d`` that are not one of them already (a circle that matches a set's mask up to the grid
-    cells at its edge is that set, drawn once). ``walls``: l = 0 is drawn as the map's walls, so the failure set
-    is filled only. Returns the legend handles of what appears on the slice."""
+def draw_sets(ax, system: System, xs: np.ndarray, ys: np.ndarray, states: torch.Tensor,
+              circles: Sequence[Disc] = (), walls: bool = False) -> list:
+    """Fill and outline the problem's sets (:func:`set_functions`) on a slice; draw the ``circles`` (centre x,
+    centre y, radius: the case's obstacles) that are not one of them already (a circle that matches a set's mask
+    up to the grid cells at its edge is that set, drawn once). ``walls``: l = 0 is drawn as the map's walls, so
+    the failure set is filled only. Returns the legend handles of what appears on the slice."""
     funcs = {k: f.reshape(len(ys), len(xs)) for k, f in set_functions(system, states).items()}
-    circles = system.obstacles_2d(xdim, ydim)
     handles, shown = [], []
     for name, f in funcs.items():
         inside = f < 0
@@ -137,17 +139,20 @@ def slice_grid(system: System, xdim: int, ydim: int, spec: dict, n: int = 201) -
 
 def plot_slice(system: System, vf, out: str | Path, xdim: str, ydim: str, spec: dict,
                delta: float | None = None, truth=None, labels=None, title: str = "", t: float = 0.0,
-               rollouts: int = 0, rollout_dt: float = 0.0025, integrator: str = "euler") -> Path:
+               rollouts: int = 0, rollout_dt: float = 0.0025, integrator: str = "euler", *, background=None,
+               obstacles: Sequence[Disc] = ()) -> Path:
     """Heat map of V(x, t) with the learned boundary (dashed), the verified set (solid), the truth and the
     problem's sets (:func:`draw_sets`), as a PNG; the figure is :func:`slice_figure`'s."""
     return _save(slice_figure(system, vf, xdim, ydim, spec, delta, truth, labels, title, t, rollouts, rollout_dt,
-                              integrator), out)
+                              integrator, background=background, obstacles=obstacles), out)
 
 
 def slice_figure(system: System, vf, xdim: str, ydim: str, spec: dict, delta: float | None = None, truth=None,
                  labels=None, title: str = "", t: float = 0.0, rollouts: int = 0, rollout_dt: float = 0.0025,
-                 integrator: str = "euler", n: int = 201):
-    """The figure of :func:`plot_slice` (not saved; the caller closes it), on an ``n`` x ``n`` grid.
+                 integrator: str = "euler", n: int = 201, *, background=None, obstacles: Sequence[Disc] = ()):
+    """The figure of :func:`plot_slice` (not saved; the caller closes it), on an ``n`` x ``n`` grid, over
+    ``background`` (``(image [H, W], extent (left, right, bottom, top))``, a map whose walls are l = 0) with the
+    circles ``obstacles`` (:func:`draw_sets`).
 
     The legend (below the axes) and the title's second line say what the contours are in the system's mode
     (:func:`mode_words`). ``rollouts`` > 0 draws that many trajectories of the learned safe policy, started on
@@ -190,7 +195,6 @@ def slice_figure(system: System, vf, xdim: str, ydim: str, spec: dict, delta: fl
                 ax.plot(path[0, k, i], path[0, k, j], "o", color="k", ms=3)
             handles.append(Line2D([], [], color="seagreen", lw=1,
                                   label=f"safe-policy rollouts ({int((~bad).sum())} ok, {int(bad.sum())} violate)"))
-    background = system.background_2d(xdim, ydim)
     if background is not None:  # a map (the F1TENTH track): drawn under the slice, its walls (l = 0) in brown
         img, extent = background
         ax.imshow(img, origin="lower", extent=extent, cmap="gray", alpha=0.35, zorder=0.5)
@@ -198,7 +202,7 @@ def slice_figure(system: System, vf, xdim: str, ydim: str, spec: dict, delta: fl
         if np.nanmin(lx) < 0 < np.nanmax(lx):
             ax.contour(xs, ys, lx, levels=[0.0], colors="saddlebrown", linewidths=1.2)
         handles.append(Line2D([], [], color="saddlebrown", lw=1.2, label="track walls (l = 0)"))
-    handles += draw_sets(ax, system, xs, ys, states, xdim, ydim, walls=background is not None)
+    handles += draw_sets(ax, system, xs, ys, states, obstacles, walls=background is not None)
     ax.set_xlim(xs[0], xs[-1])
     ax.set_ylim(ys[0], ys[-1])
     if _equal_aspect(system, xdim, ydim):
@@ -288,11 +292,11 @@ def _save(fig, out: str | Path) -> Path:
 
 
 def plot_panels(system: System, panels: list[dict], out: str | Path, xdim: str, ydim: str, spec: dict,
-                truth=None, title: str = "") -> Path:
+                truth=None, title: str = "", obstacles: Sequence[Disc] = ()) -> Path:
     """The paper's Fig. 3: one slice per method side by side. Each panel is ``{"title", "vf", "delta"}`` (a value
     function: its V = 0 dashed, its verified level solid) or ``{"title", "labels"}`` (a label set near the slice);
-    the truth's boundary in gold and the problem's sets (:func:`draw_sets`) on every panel; the legend and the
-    title's last line in the mode's words (:func:`mode_words`)."""
+    the truth's boundary in gold and the problem's sets with the circles ``obstacles`` (:func:`draw_sets`) on every
+    panel; the legend and the title's last line in the mode's words (:func:`mode_words`)."""
     i, j = system.state_names.index(xdim), system.state_names.index(ydim)
     xs, ys, states = slice_grid(system, i, j, spec)
     tt = torch.zeros(states.shape[0])
@@ -324,7 +328,7 @@ def plot_panels(system: System, panels: list[dict], out: str | Path, xdim: str, 
             ax.scatter(lab.x[near, i], lab.x[near, j], c=lab.v[near], cmap=cmap, vmin=-lim, vmax=lim, s=4)
         if g is not None and np.nanmin(g) < 0 < np.nanmax(g):
             ax.contour(xs, ys, g, levels=[0.0], colors="gold", linewidths=1.8, zorder=3)
-        sets = draw_sets(ax, system, xs, ys, states, xdim, ydim)
+        sets = draw_sets(ax, system, xs, ys, states, obstacles)
         ax.set_xlim(xs[0], xs[-1])
         ax.set_ylim(ys[0], ys[-1])
         if _equal_aspect(system, xdim, ydim):

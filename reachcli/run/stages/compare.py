@@ -256,14 +256,15 @@ def compare(make_config: Callable[[list[str]], Config], base: str | Path, method
     table = {**provenance(cfg, "compare", [r["model"] for r in merged]), "budget_steps": budget(cfg),
              "slice": next(iter(cfg.verify.slices), None), "rows": merged, **({"not_run": not_run} if not_run else {})}
     if gt is not None and cfg.verify.slices and (base / output("bootstrap")).exists():
-        table["figure"] = str(figure(cfg, base, table, gt, base / "plots" / "compare_fig3.png"))
+        table["figure"] = str(figure(cfg, base, table, gt, base / "plots" / "compare_fig3.png", case))
     write_json(base / "compare.json", table)
     write_bytes(base / "compare.md", (format_table(table) + "\n").encode())
     return table
 
 
-def figure(cfg: Config, base: Path, table: dict, gt: Path, out: Path) -> Path:
-    """The paper's Fig. 3: the first slice of the config for the truth, the MPC data and every method."""
+def figure(cfg: Config, base: Path, table: dict, gt: Path, out: Path, case: CaseSpec | None = None) -> Path:
+    """The paper's Fig. 3: the first slice of the config for the truth, the MPC data and every method (with the
+    case's ``plot.obstacles``)."""
     from reachcli.run import plots
 
     system = build_system(cfg)
@@ -279,8 +280,9 @@ def figure(cfg: Config, base: Path, table: dict, gt: Path, out: Path) -> Path:
         else:
             panels.append({"title": r["method"], "vf": load_value_function(r["model"]), "delta": r["delta"]})
     files_prepare(out)
+    _, circles = (case or CaseSpec()).scenery(system, free[0], free[1])
     return plots.plot_panels(system, panels, out, free[0], free[1], spec, load_value_function(gt),
-                             title=f"{system.name}: slice {name}, t = 0")
+                             title=f"{system.name}: slice {name}, t = 0", obstacles=circles)
 
 
 def _pct(v) -> str:

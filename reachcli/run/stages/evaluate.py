@@ -14,6 +14,7 @@ from reachcli.method.certificate import certificate
 from reachcli.method.valuefn import ValueFunction
 from reachcli.run import distributed, files
 from reachcli.run.artifacts import read_json, read_labels, runtime, write_json
+from reachcli.run.case import CaseSpec
 from reachcli.run.checkpoint import metrics_path
 from reachcli.run.graph import TRAINING, output
 from reachcli.run.load import load_value_function
@@ -103,11 +104,13 @@ def read_report(path: str | Path) -> dict:
 def plot(config: Config, model_path: str | Path, folder: str | Path, xdim: str | None = None,
          ydim: str | None = None, fixed: dict | None = None, slice_names: list[str] | None = None,
          verify_json: str | Path | None = None, ground_truth_path: str | Path | None = None,
-         labels_path: str | Path | None = None, rollouts: int = 0, t: float = 0.0) -> list[Path]:
+         labels_path: str | Path | None = None, rollouts: int = 0, t: float = 0.0, *,
+         case: CaseSpec | None = None) -> list[Path]:
     """The paper's Fig. 3 style: value slices with learned, verified and true contours; training curves.
 
     Slices are ``slice_names`` of ``verify.slices`` (``["all"]``: each one) with ``fixed`` on top, or
-    ``fixed`` alone; rollouts are verify's closed loop at ``verify.dt`` and ``verify.integrator``.
+    ``fixed`` alone; rollouts are verify's closed loop at ``verify.dt`` and ``verify.integrator``; each slice
+    draws the case's ``plot.background`` and ``plot.obstacles`` (:meth:`CaseSpec.scenery`).
     """
     from reachcli.run import plots
 
@@ -142,6 +145,7 @@ def plot(config: Config, model_path: str | Path, folder: str | Path, xdim: str |
     truth = load_value_function(ground_truth_path) if ground_truth_path is not None else None
     lab = read_labels(labels_path, system) if labels_path is not None else None
     vc = config.verify
+    background, circles = (case or CaseSpec()).scenery(system, xdim, ydim)
     folder = files.prepare(folder, folder=True)
     written = []
     for name, spec in jobs:
@@ -150,7 +154,7 @@ def plot(config: Config, model_path: str | Path, folder: str | Path, xdim: str |
         title = f"{system.name}: V at t = {t:g}, slice {name}" if name and len(spec) > 4 else ""
         written.append(plots.plot_slice(system, vf, folder / f"slice_{tag}.png", xdim, ydim, spec, delta, truth, lab,
                                         title=title, t=t, rollouts=rollouts, rollout_dt=vc.dt,
-                                        integrator=vc.integrator))
+                                        integrator=vc.integrator, background=background, obstacles=circles))
     folder_of = Path(model_path).parent
     segments = sorted(folder_of.glob("curriculum.seg*.metrics.jsonl"),  # a curriculum run as cluster segments
                       key=lambda q: int("".join(ch for ch in q.name.split(".")[1] if ch.isdigit()) or 0))

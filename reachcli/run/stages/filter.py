@@ -1,5 +1,7 @@
 """The safety-filter stage (paper Sec. IV-D): a racing nominal controller, filtered, over long episodes.
 
+The nominal controller and where the episodes start are the case's (``case.filter.nominal`` and
+``case.filter.start_states`` of its YAML, :mod:`reachcli.run.case`); the functions below take them as arguments.
 Episodes start inside the verified set; every filter drives the same start states, batched, until
 ``horizon_s`` or the first collision (l(x) <= 0) or non-finite state, which freezes that episode and
 counts as a collision. The report gives, per filter, the collision rate, the distance travelled, the
@@ -26,6 +28,7 @@ from reachcli.method.safety_filter import MPCFilter, SafetyFilter
 from reachcli.method.verify import epsilon_bound
 from reachcli.run import files, progress
 from reachcli.run.artifacts import runtime, write_json
+from reachcli.run.case import NEED_NOMINAL, CaseSpec
 from reachcli.run.load import load_value_function
 from reachcli.run.stages.common import build_system, resolve_device
 from reachcli.run.stages.evaluate import read_report, same_system
@@ -81,6 +84,13 @@ def _apply(filt, t: torch.Tensor, x: torch.Tensor, u: torch.Tensor, rows: torch.
 
 
 Opponent = Callable[[int, torch.Tensor, torch.Tensor], torch.Tensor]  # (step k, states [R, n], their rows) -> d
+StartStates = Callable[[System, int, torch.Generator, object], torch.Tensor]  # (system, n, generator, device) -> x
+
+
+def box_starts(system: System, n: int, generator: torch.Generator | None, device=None) -> torch.Tensor:
+    """Candidate start states uniform in the box of interest: those of a case that names no
+    ``case.filter.start_states``."""
+    return system.sample_states(n, generator, device=device, verify=True)
 
 
 def episode_opponent(kind: str, system: System, vf, batch: int, steps: int, dt: float,
@@ -188,13 +198,14 @@ def latency(filt, nominal: Callable, states: torch.Tensor, warmup: int = 3) -> l
 
 
 def start_states(system: System, vf, n: int, delta: float, generator: torch.Generator, device,
-                 max_draws: int = 2_000_000) -> tuple[torch.Tensor, int, int]:
-    """``(states, kept, drawn)``: up to n states with V(x, 0) > delta and l(x) > 0, by rejection from the system's
-    ``filter_start_states(n, generator, device)`` where it has one, else uniform in the box of interest."""
+                 max_draws: int = 2_000_000, draw: StartStates | None = None) -> tuple[torch.Tensor, int, int]:
+    """``(states, kept, drawn)``: up to n states with V(x, 0) > delta and l(x) > 0, by rejection from
+    ``draw(system, n, generator, device)`` (the case's ``filter.start_states``; None: :func:`box_starts`)."""
+    draw = draw or box_starts
     batch = max(1024, 4 * n)
     found, drawn, kept = [], 0, 0
     while kept < n and drawn < max_draws:
-        cand = system.filter_start_states(batch, generator, device)
+        cand = draw(system, batch, generator, device)
         drawn += cand.shape[0]
         v = vf.value(torch.zeros(cand.shape[0], device=cand.device), clip_to_box(system, cand))
         ok = (v > delta) & (system.boundary(cand) > 0) & torch.isfinite(cand).all(-1)
@@ -242,13 +253,13 @@ def filter_level(cert: Certificate | None, threshold: float | None, margin: floa
 
 
 def choose_start_states(system: System, vf, n: int, cert: Certificate | None, generator: torch.Generator, device,
-                        log=print) -> tuple[torch.Tensor, str, str | None, float]:
-    """``(states, start_set, reason, level)``: n episode starts in the verified set where it holds n of them, else
-    in the learned set (V > 0), else anywhere in the box with l > 0; ``reason`` says why a fallback was taken. The
-    filter never refuses for want of start states."""
+                        log=print, draw: StartStates | None = None) -> tuple[torch.Tensor, str, str | None, float]:
+    """``(states, start_set, reason, level)``: n episode starts (drawn by ``draw``, see :func:`start_states`) in the
+    verified set where it holds n of them, else in the learned set (V > 0), else anywhere in the box with l > 0;
+    ``reason`` says why a fallback was taken. The filter never refuses for want of start states."""
     if cert is not None and cert.verified:
         delta = float(cert.delta) if cert.kind == "level" else -math.inf
-        x, kept, drawn = start_states(system, vf, n, delta, generator, device)
+        x, kept, drawn = start_states(system, vf, n, delta, generator, device, draw=draw)
         if kept == n:
             return x, "verified", None, delta
         reason = f"only {kept} of {n} start states in the verified set (V(x, 0) > {delta:g}) in {drawn:,} draws"
@@ -256,16 +267,16 @@ def choose_start_states(system: System, vf, n: int, cert: Certificate | None, ge
         reason = "no verify report"
     else:
         reason = cert.reason
-    x, kept, drawn = start_states(system, vf, n, 0.0, generator, device)
+    x, kept, drawn = start_states(system, vf, n, 0.0, generator, device, draw=draw)
     if kept == n:
         log(f"filter: {reason}: the episodes start in the learned set (V > 0) instead")
         return x, "learned", reason, 0.0
     reason += f"; only {kept} of {n} in the learned set (V(x, 0) > 0) in {drawn:,} draws"
     log(f"filter: {reason}: the episodes start anywhere in the box with l > 0")
-    x, kept, drawn = start_states(system, vf, n, -math.inf, generator, device)
+    x, kept, drawn = start_states(system, vf, n, -math.inf, generator, device, draw=draw)
     if kept < n:
         raise ReachError(f"system {system.name}: only {kept} of {n} filter start states with l > 0 in {drawn:,} "
-                         "draws (filter_start_states)")
+                         "draws (the case's filter.start_states)")
     return x, "box", reason, -math.inf
 
 
@@ -292,10 +303,13 @@ def _summary(ep: Episodes, lat: list[float]) -> dict:
 def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes: int = 30,
                filters: Sequence[str] = FILTERS, horizon_s: float = 25.0, dt: float | None = None, log=print, *,
                verify_json: str | Path | None = None, gamma: float = 1.0, threshold: float | None = None,
-               margin: float = 0.0, mpc_iterations: int = MPC_ITERATIONS, latency_samples: int = 100) -> dict:
-    """Race the system's nominal controller through each filter from start states in the verified set (see
-    :func:`choose_start_states`), the filters keeping V above :func:`filter_level`; write the report ``out`` (JSON)
-    and the trajectories ``out.with_suffix('.png')``. ``dt`` defaults to ``filter.dt``."""
+               margin: float = 0.0, mpc_iterations: int = MPC_ITERATIONS, latency_samples: int = 100,
+               case: CaseSpec | None = None) -> dict:
+    """Race the case's nominal controller (``case.filter.nominal``) through each filter from start states in the
+    verified set (see :func:`choose_start_states`; drawn by ``case.filter.start_states``), the filters keeping V
+    above :func:`filter_level`; write the report ``out`` (JSON) and the trajectories ``out.with_suffix('.png')``
+    (over the case's plot background and obstacles). ``dt`` defaults to ``filter.dt``."""
+    case = case or CaseSpec()
     system = build_system(config)
     if system.mode != "avoid":
         raise ReachError(f"system {system.name}: the safety filter keeps a system out of its failure set (an avoid "
@@ -313,10 +327,8 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
                            ("latency_samples", latency_samples, latency_samples >= 0)):
         if not (ok and math.isfinite(value)):
             raise ArgumentError(arg, f"{value}: out of range")
-    nominal = system.nominal_controller()
-    if nominal is None:
-        raise ReachError(f"system {system.name}: this system has no nominal controller for the filter "
-                         "(System.nominal_controller)")
+    nominal = case.function("filter.nominal", need=NEED_NOMINAL)(system)
+    draw = case.function("filter.start_states")
     cert = read_certificate(verify_json, system)
     level, level_source = filter_level(cert, threshold, margin)
     out = files.prepare(out)
@@ -327,7 +339,8 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
     g = rng.generator(device, rng.stream_seed(config.seed, 4000))
     start = time.perf_counter()
     with torch.no_grad():
-        x0, start_set, start_reason, start_level = choose_start_states(system, vf, episodes, cert, g, device, log)
+        x0, start_set, start_reason, start_level = choose_start_states(system, vf, episodes, cert, g, device, log,
+                                                                       draw)
         steps = max(1, int(round(horizon_s / dt)))
         log(f"filter: {episodes} episodes of {steps} steps (dt = {dt:g} s) x {len(filters)} filters "
             f"{filters}, from the {start_set} set (V(x, 0) > {start_level:g}), keeping V above {level:g} "
@@ -363,7 +376,7 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
         todo = [f for f in filters if f in fc.certify] if fc.certify_samples > 0 else []
         if todo:
             gc = rng.generator(device, rng.stream_seed(config.seed, 4001))
-            xc, kept, drawn = start_states(system, vf, fc.certify_samples, start_level, gc, device)
+            xc, kept, drawn = start_states(system, vf, fc.certify_samples, start_level, gc, device, draw=draw)
             log(f"filter: certifying {todo} from {kept:,} start states in the {start_set} set "
                 f"({drawn:,} drawn), over T = {float(system.horizon):g} s and the episode's {horizon_s:g} s")
             for name in todo:
@@ -409,7 +422,8 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
         "seconds": time.perf_counter() - start,
     }
     write_json(out, report)
-    plot_episodes(system, results, png, level)
+    background, circles = case.scenery(system, system.state_names[0], system.state_names[1])
+    plot_episodes(system, results, png, level, background, circles)
     for name, r in report["filters"].items():
         log(f"  {name:>6}: collisions {r['collisions']}/{episodes}, distance {r['mean_distance_m']:.3g}, "
             f"intervention {100 * r['intervention_rate']:.1f}%, latency {r['latency_ms_median'] or 0:.3g} ms "
@@ -417,10 +431,11 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
     return report
 
 
-def plot_episodes(system: System, results: dict[str, Episodes], out: str | Path, level: float = 0.0) -> Path:
+def plot_episodes(system: System, results: dict[str, Episodes], out: str | Path, level: float = 0.0,
+                  background=None, obstacles: Sequence[tuple[float, float, float]] = ()) -> Path:
     """One panel per filter: trajectories on the first two states coloured by V(x, 0), start dots, collision
-    crosses, over the system's ``background_2d()`` (an image and its extent (left, right, bottom, top), drawn
-    with row 0 at the bottom) where it has one."""
+    crosses, over ``background`` (an image and its extent (left, right, bottom, top), drawn with row 0 at the
+    bottom: the case's ``plot.background``) and the circles ``obstacles`` (centre x, centre y, radius)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -435,8 +450,6 @@ def plot_episodes(system: System, results: dict[str, Episodes], out: str | Path,
     vals = vals[np.isfinite(vals)]
     lim = max(float(np.abs(vals).max()) if vals.size else 1.0, 1e-6)
     norm = TwoSlopeNorm(vcenter=0.0, vmin=-lim, vmax=lim)
-    background = system.background_2d(xname, yname)
-    circles = system.obstacles_2d(xname, yname)
     lc = None
     for ax, name in zip(axes[0], names, strict=True):
         ep = results[name]
@@ -445,7 +458,7 @@ def plot_episodes(system: System, results: dict[str, Episodes], out: str | Path,
             image, extent = background
             ax.imshow(image, extent=extent, origin="lower", cmap="Greys", alpha=0.6, zorder=0)
             ax.set_aspect("equal")
-        for cx, cy, r in circles:
+        for cx, cy, r in obstacles:
             ax.add_patch(plt.Circle((cx, cy), r, facecolor="0.35", edgecolor="k", alpha=0.8, zorder=1))
         for k in range(path.shape[1]):
             pts = path[:, k, :2]
