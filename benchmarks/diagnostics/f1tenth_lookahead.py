@@ -22,19 +22,21 @@ from reachcli import rng
 from reachcli.config import load_config
 from reachcli.method.labels import mpc
 from reachcli.method.rollout import clip_to_box
+from reachcli.run.case import NEED_NOMINAL, CaseSpec, read_case
 from reachcli.run.load import load_value_function
 from reachcli.run.stages.common import build_system
 from reachcli.run.stages.filter import make_filter, run_episodes, start_states
 
 
-def episodes(cfg, system, vf, n: int, look: dict, level: float):
-    """The filter stage's n start states (its stream) and the lookahead's 25 s episodes from them."""
+def episodes(cfg, case: CaseSpec, system, vf, n: int, look: dict, level: float):
+    """The filter stage's n start states (its stream, the case's filter.start_states) and the lookahead's 25 s
+    episodes from them, driven by the case's filter.nominal."""
     g = rng.generator("cpu", rng.stream_seed(cfg.seed, 4000))
-    x0, _, _ = start_states(system, vf, n, 0.0, g, "cpu")
+    x0, _, _ = start_states(system, vf, n, 0.0, g, "cpu", draw=case.function("filter.start_states"))
     filt = make_filter("lookahead", system, vf, 1.0, level, cfg.mpc, g, 2, cfg.filter.dt, look)
     steps = int(round(cfg.filter.horizon / cfg.filter.dt))
-    return run_episodes(system, vf, system.nominal_controller(), filt, x0, cfg.filter.dt, steps,
-                        cfg.filter.integrator, keep_every=10)
+    nominal = case.function("filter.nominal", need=NEED_NOMINAL)(system)
+    return run_episodes(system, vf, nominal, filt, x0, cfg.filter.dt, steps, cfg.filter.integrator, keep_every=10)
 
 
 def main() -> None:
@@ -48,7 +50,7 @@ def main() -> None:
     ap.add_argument("--level", type=float, default=0.1)
     a = ap.parse_args()
     torch.set_num_threads(1)
-    cfg = load_config(a.config, a.profile)
+    cfg, case = load_config(a.config, a.profile), read_case(a.config)
     system = build_system(cfg)
     vf = load_value_function(a.checkpoint)
     fc = cfg.filter
@@ -64,13 +66,13 @@ def main() -> None:
                 for (key, cast), val in zip(keys, parts[1:], strict=False):
                     look[key] = cast(val)
                 start = time.perf_counter()
-                ep = episodes(cfg, system, vf, a.episodes, look, a.level)
+                ep = episodes(cfg, case, system, vf, a.episodes, look, a.level)
                 iv = float(ep.intervened.sum()) / max(1, int(ep.driven.sum()))
                 print(f"{spec:>22}: collisions {int(ep.collided.sum())} / {a.episodes}, distance "
                       f"{float(ep.distance.mean()):.1f} m, interventions {100 * iv:.1f}%, mean speed "
                       f"{float(ep.path[:, :, 3].mean()):.2f} m/s ({time.perf_counter() - start:.0f} s)", flush=True)
             return
-        ep = episodes(cfg, system, vf, a.episodes, base, a.level)
+        ep = episodes(cfg, case, system, vf, a.episodes, base, a.level)
         rows = []
         for b in ep.collided.nonzero().squeeze(1).tolist():
             k_end = int(ep.driven[b]) // 10  # the path keeps every 10th step
