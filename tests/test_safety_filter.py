@@ -278,6 +278,27 @@ def test_the_online_mpc_keeps_it_off_the_wall_too():
     assert len(stage.latency(filt, into_the_wall(s), x0[:5])) == 5
 
 
+def test_latencies_time_the_filters_in_turn_on_each_state():
+    """Side by side: on every state each filter is called once, one after the other, before the next state, so a
+    change of the machine's load falls on all of them alike; warm-up states are called but not timed."""
+    calls = []
+
+    class Recorder:
+        def __init__(self, name):
+            self.name = name
+
+        def control(self, t, x, u):
+            calls.append((self.name, float(x[0, 0])))
+            self.last_intervened = torch.zeros(x.shape[0], dtype=torch.bool)
+            return u
+
+    x = torch.arange(4.0).reshape(4, 1).repeat(1, 2)
+    ms = stage.latencies({"a": Recorder("a"), "b": Recorder("b")}, lambda t, x: torch.zeros(x.shape[0], 1), x,
+                         warmup=2)
+    assert [len(v) for v in ms.values()] == [4, 4] and all(m >= 0 for v in ms.values() for m in v)
+    assert calls == [(n, float(i)) for i in (0, 1, 0, 1, 2, 3) for n in ("a", "b")]
+
+
 # ---- pure pursuit -----------------------------------------------------------------------------------------
 def test_pure_pursuit_follows_a_circle():
     """A kinematic car (x, y, delta, v, psi) at 2 m/s on a circle of radius 5 m, from on and 0.5 m off the

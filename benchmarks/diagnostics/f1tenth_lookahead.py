@@ -25,7 +25,7 @@ from reachcli.method.rollout import clip_to_box
 from reachcli.run.case import NEED_NOMINAL, CaseSpec, read_case
 from reachcli.run.load import load_value_function
 from reachcli.run.stages.common import build_system
-from reachcli.run.stages.filter import make_filter, run_episodes, start_states
+from reachcli.run.stages.filter import lookahead_options, make_filter, run_episodes, start_states
 
 
 def episodes(cfg, case: CaseSpec, system, vf, n: int, look: dict, level: float):
@@ -54,9 +54,7 @@ def main() -> None:
     system = build_system(cfg)
     vf = load_value_function(a.checkpoint)
     fc = cfg.filter
-    base = {"steps": fc.lookahead_steps, "samples": fc.lookahead_samples, "noise": fc.lookahead_noise,
-            "method": fc.lookahead_integrator, "dt": fc.lookahead_dt, "policy": fc.lookahead_policy,
-            "lattice": fc.lookahead_lattice, "select": fc.lookahead_select, "hysteresis": fc.lookahead_hysteresis}
+    base = lookahead_options(fc)
     with torch.no_grad():
         if a.what == "variants":
             for spec in a.variants:

@@ -5,7 +5,8 @@ The nominal controller and where the episodes start are the case's (``case.filte
 Episodes start inside the verified set; every filter drives the same start states, batched, until
 ``horizon_s`` or the first collision (l(x) <= 0) or non-finite state, which freezes that episode and
 counts as a collision. The report gives, per filter, the collision rate, the distance travelled, the
-share of steps the filter changed the nominal control, and the latency of one call at batch size 1.
+share of steps the filter changed the nominal control, and the latency of one call at batch size 1 (every filter
+timed in turn on the same states, which the filters' episodes visited).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 import torch
 
 from reachcli import rng
-from reachcli.config import Config, MPCConfig
+from reachcli.config import Config, FilterConfig, MPCConfig
 from reachcli.errors import ArgumentError, ReachError
 from reachcli.method.certificate import Certificate, certificate
 from reachcli.method.rollout import clip_to_box, learned_disturbance, sample_disturbances, step
@@ -54,6 +55,13 @@ class Episodes:
     driven: torch.Tensor  # [B] steps driven
     path: torch.Tensor  # [K, B, n] states every few steps (a stopped episode repeats its last state)
     value: torch.Tensor  # [K, B] V(x, 0) along the path
+
+
+def lookahead_options(fc: FilterConfig) -> dict:
+    """The lookahead's settings from the config's ``filter.lookahead_*`` keys, as :func:`make_filter` takes them."""
+    return {"steps": fc.lookahead_steps, "samples": fc.lookahead_samples, "noise": fc.lookahead_noise,
+            "method": fc.lookahead_integrator or fc.integrator, "dt": fc.lookahead_dt, "policy": fc.lookahead_policy,
+            "lattice": fc.lookahead_lattice, "select": fc.lookahead_select, "hysteresis": fc.lookahead_hysteresis}
 
 
 def make_filter(name: str, system: System, vf, gamma: float = 1.0, threshold: float = 0.0,
@@ -178,23 +186,30 @@ def evaluate_filters(system: System, vf, nominal: Callable, x0: torch.Tensor, fi
     return out
 
 
-def latency(filt, nominal: Callable, states: torch.Tensor, warmup: int = 3) -> list[float]:
-    """Milliseconds of one filter call at batch size 1 on each state, after ``warmup`` untimed calls (the nominal
-    is computed outside the timing)."""
+def latencies(filters: dict, nominal: Callable, states: torch.Tensor, warmup: int = 3) -> dict[str, list[float]]:
+    """Milliseconds of one call at batch size 1 of each filter on each state, the filters timed in turn on every
+    state (side by side: all see the same machine load, so their ratio holds while the load moves), after
+    ``warmup`` untimed states (the nominal is computed outside the timing)."""
     zero = torch.zeros(1, dtype=states.dtype, device=states.device)
     sync = torch.cuda.synchronize if states.device.type == "cuda" else (lambda: None)
     order = [*range(min(warmup, states.shape[0])), *range(states.shape[0])]
-    ms = []
+    ms: dict[str, list[float]] = {name: [] for name in filters}
     for n, i in enumerate(order):
         x = states[i:i + 1]
         u = nominal(zero, x).to(x.dtype)
-        sync()
-        start = time.perf_counter()
-        _apply(filt, zero, x, u)
-        sync()
-        if n >= len(order) - states.shape[0]:
-            ms.append(1e3 * (time.perf_counter() - start))
+        for name, filt in filters.items():
+            sync()
+            start = time.perf_counter()
+            _apply(filt, zero, x, u)
+            sync()
+            if n >= len(order) - states.shape[0]:
+                ms[name].append(1e3 * (time.perf_counter() - start))
     return ms
+
+
+def latency(filt, nominal: Callable, states: torch.Tensor, warmup: int = 3) -> list[float]:
+    """:func:`latencies` of one filter."""
+    return latencies({"filter": filt}, nominal, states, warmup)["filter"]
 
 
 def start_states(system: System, vf, n: int, delta: float, generator: torch.Generator, device,
@@ -354,10 +369,7 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
                     done["n"] += steps
 
             fc = config.filter
-            look = {"steps": fc.lookahead_steps, "samples": fc.lookahead_samples, "noise": fc.lookahead_noise,
-                    "method": fc.lookahead_integrator or method, "dt": fc.lookahead_dt, "policy": fc.lookahead_policy,
-                    "lattice": fc.lookahead_lattice, "select": fc.lookahead_select,
-                    "hysteresis": fc.lookahead_hysteresis}
+            look = lookahead_options(fc)
             game = system.disturbance_dim > 0
             go = rng.generator(device, rng.stream_seed(config.seed, 4002)) if game else None
             opponent = episode_opponent(fc.opponent, system, vf, episodes, steps, dt, go)
@@ -365,13 +377,11 @@ def run_filter(config: Config, checkpoint: str | Path, out: str | Path, episodes
                                        method=method, mpc_cfg=config.mpc, generator=g, mpc_iterations=mpc_iterations,
                                        keep_every=max(1, steps // MAX_POINTS), on_step=on_step, lookahead=look,
                                        opponent=opponent)
-        lat = {}
-        for name, ep in results.items():
-            pool = ep.path.reshape(-1, ep.path.shape[-1])
-            pool = pool[torch.isfinite(pool).all(-1) & (system.boundary(pool) > 0)]
-            pick = torch.randperm(pool.shape[0], generator=g, device=pool.device)[:latency_samples]
-            filt = make_filter(name, system, vf, gamma, level, config.mpc, g, mpc_iterations, dt, look)
-            lat[name] = latency(filt, nominal, pool[pick])
+        pool = torch.cat([ep.path.reshape(-1, ep.path.shape[-1]) for ep in results.values()])  # states they visit
+        pool = pool[torch.isfinite(pool).all(-1) & (system.boundary(pool) > 0)]
+        pick = torch.randperm(pool.shape[0], generator=g, device=pool.device)[:latency_samples]
+        lat = latencies({name: make_filter(name, system, vf, gamma, level, config.mpc, g, mpc_iterations, dt, look)
+                         for name in results}, nominal, pool[pick])
         certified = {}
         todo = [f for f in filters if f in fc.certify] if fc.certify_samples > 0 else []
         if todo:
