@@ -11,10 +11,11 @@ import torch
 from matplotlib.contour import ContourSet
 from matplotlib.patches import Circle
 
-from examples.dubins_reach_avoid import obstacle_disc
 from reachcli.run import plots
-from systems import get_system
+from systems import get_system, import_here
 from systems.air3d import capture_disc
+
+obstacle_disc = import_here("examples.dubins_reach_avoid").obstacle_disc  # a user's file: found from the checkout
 
 DUBINS_RA = "examples.dubins_reach_avoid:DubinsReachAvoid"
 
